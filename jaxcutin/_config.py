@@ -1,0 +1,57 @@
+"""Process-wide JAX settings that fidelity to the reference depends on.
+
+Two XLA CPU behaviours change float64 results in the last bit, and last bits
+decide thresholds in JRC-FSM's models (crash / no crash, safe / unsafe):
+
+* fused multiply-add: XLA lets LLVM contract ``a * b + c`` into one FMA
+  instruction (one rounding instead of two) whenever the CPU has FMA. numpy
+  and the reference round twice. ``--xla_cpu_max_isa=AVX`` keeps vector code
+  (AVX, 4 doubles wide) but leaves FMA out, so every product is rounded.
+* ``a / broadcast(b)`` is rewritten to ``a * (1 / b)`` by XLA's algebraic
+  simplifier. That one is handled in the kernels: every divisor is a per-case
+  array (see :mod:`jaxcutin.scenario`), never a scalar constant.
+
+The flag must be in ``XLA_FLAGS`` before JAX creates its CPU backend, so this
+module runs when :mod:`jaxcutin` is imported. Set ``JAXCUTIN_KEEP_XLA_FLAGS=1``
+to leave ``XLA_FLAGS`` alone (results may then differ from the reference in
+rare threshold cases).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+ISA_FLAG = "--xla_cpu_max_isa=AVX"
+
+
+def configure_xla_flags() -> None:
+    """Add the no-FMA flag to ``XLA_FLAGS`` unless the user opted out or set an ISA."""
+    if os.environ.get("JAXCUTIN_KEEP_XLA_FLAGS"):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_max_isa" in flags:
+        return
+    os.environ["XLA_FLAGS"] = (flags + " " + ISA_FLAG).strip()
+
+
+def configure_jax() -> None:
+    """Enable float64 and warn when the CPU backend already started without the flag."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        from jax._src import xla_bridge
+
+        started = bool(getattr(xla_bridge, "_backends", {}))
+    except Exception:  # pragma: no cover - private API moved
+        started = False
+    if started and ISA_FLAG not in os.environ.get("XLA_FLAGS", "") and not os.environ.get(
+        "JAXCUTIN_KEEP_XLA_FLAGS"
+    ):
+        warnings.warn(
+            "jaxcutin was imported after JAX started its CPU backend, so XLA may use fused "
+            "multiply-add; float64 results can differ from JRC-FSM in the last bit. Import "
+            "jaxcutin before using JAX, or set XLA_FLAGS=" + ISA_FLAG,
+            stacklevel=3,
+        )

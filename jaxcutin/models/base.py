@@ -1,0 +1,110 @@
+"""What every safety model shares: its signature, its observation, its helpers.
+
+A model is a :class:`SafetyModel` of pure functions on scalars of one case::
+
+    init(params)                       -> state
+    check(params, state, obs)          -> (Check, state)
+    react(params, state, obs, check)   -> (v_next_mps, state)
+
+``check`` runs every step; ``react`` only counts on unsafe steps (the
+simulator selects its result only then), as in JRC-FSM's ``control``.
+``params`` is a frozen dataclass registered as a pytree: its leaves can be
+batched (one value per case) and differentiated.
+
+The helpers below write the reference's expressions in the reference's order
+of operations, so float64 results agree to the last bit; Python's ``min`` and
+``max`` are not ``jnp.minimum``/``jnp.maximum`` for NaN and signed zeros, so
+they get their own helpers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+
+class Obs(NamedTuple):
+    """The state a model reads at loop index ``i`` (scalars of one case)."""
+
+    ego_x_m: Any
+    ego_y_m: Any
+    ego_v_mps: Any
+    ego_v_prev_mps: Any  # speed at i - 1 (the initial speed at i = 0, as in the reference)
+    cut_x_m: Any
+    cut_y_m: Any
+    cut_vx_mps: Any
+    cut_vy_mps: Any
+    length_m: Any
+    width_m: Any
+    freq_hz: Any
+
+
+class Check(NamedTuple):
+    safe: Any  # bool
+    stop: Any  # bool: end the case after this step (CC_human_driver's large-TTC flag)
+    cfs: Any  # FSM's surrogates of this step (0 for other models)
+    pfs: Any
+
+
+class BrakeState(NamedTuple):
+    """State of the four baseline reactions."""
+
+    decel_mps2: Any
+    rt_left_s: Any  # reaction-time counter, counts down by 1/freq per unsafe step
+
+
+class SafetyModel(NamedTuple):
+    name: str
+    params_cls: type
+    init: Callable[[Any], Any]
+    check: Callable[[Any, Any, Obs], tuple[Check, Any]]
+    react: Callable[[Any, Any, Obs, Check], tuple[Any, Any]]
+    writes_fuzzy: bool = False  # whether PFS/CFS are model outputs (FSM)
+
+
+def py_min(a, b):
+    """Python's ``min(a, b)``: ``b`` only when ``b < a``."""
+    return jnp.where(b < a, b, a)
+
+
+def py_max(a, b):
+    """Python's ``max(a, b)``: ``b`` only when ``b > a``."""
+    return jnp.where(b > a, b, a)
+
+
+def lat_gap_m(o: Obs):
+    """``abs(y_ego - y_cut) - w/2 - w/2``: lateral clearance between the boxes."""
+    return jnp.abs(o.ego_y_m - o.cut_y_m) - o.width_m / 2 - o.width_m / 2
+
+
+def lon_gap_m(o: Obs):
+    """``abs(x_ego - x_cut) - l/2 - l/2``: longitudinal clearance between the boxes."""
+    return jnp.abs(o.ego_x_m - o.cut_x_m) - o.length_m / 2 - o.length_m / 2
+
+
+def ego_ahead(o: Obs):
+    return o.ego_x_m > o.cut_x_m
+
+
+def safe_check(safe, o: Obs, stop=False) -> Check:
+    zero = jnp.zeros_like(o.ego_v_mps)
+    return Check(safe=safe, stop=jnp.asarray(stop) & jnp.ones_like(safe), cfs=zero, pfs=zero)
+
+
+def brake_init(rt_s) -> BrakeState:
+    return BrakeState(decel_mps2=jnp.zeros_like(rt_s), rt_left_s=rt_s)
+
+
+def count_down(state: BrakeState, o: Obs) -> tuple[Any, BrakeState]:
+    """Whether the reaction time is still running, and the counter after this step."""
+    running = state.rt_left_s > 0
+    left = jnp.where(running, state.rt_left_s - 1 / o.freq_hz, state.rt_left_s)
+    return running, state._replace(rt_left_s=left)
+
+
+def jerk_limited_brake(state: BrakeState, o: Obs, jerk_mps3, max_decel_mps2):
+    """Deceleration ramps by ``jerk / freq`` up to ``max_decel``; speed never below 0."""
+    decel = py_min(state.decel_mps2 + jerk_mps3 / o.freq_hz, max_decel_mps2)
+    return decel, py_max(o.ego_v_mps - decel / o.freq_hz, 0.0)

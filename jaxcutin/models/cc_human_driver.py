@@ -1,0 +1,70 @@
+"""CC_human_driver: the careful and competent human driver of UNECE R157.
+
+Source: UN Regulation No. 157 (ALKS), Annex 4, Appendix 3; implemented as in
+JRC-FSM ``utility/models.py`` (``CC_check_safety_cut_in``, ``CC_react``).
+
+check, cut-in: safe when the ego is ahead of the cut-in car, or the lateral
+clearance is positive, or ``|gap_long / (v_ego - v_cut)| > critical_ttc``;
+in that last case the reference also ends the case at once (its
+``large_TTC`` flag), which is part of every published CC_human_driver number.
+
+react: ``reaction_time`` of releasing the pedal (``release_decel``, speed not
+clamped at 0), then the deceleration ramps by ``jerk`` to ``max_decel``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .base import (
+    BrakeState,
+    Check,
+    Obs,
+    SafetyModel,
+    brake_init,
+    count_down,
+    ego_ahead,
+    jerk_limited_brake,
+    lat_gap_m,
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CCParams:
+    reaction_time_s: float = 0.75
+    jerk_mps3: float = 12.65
+    max_decel_mps2: float = 0.774 * 9.81
+    release_decel_mps2: float = 0.4
+    critical_ttc_s: float = 2.0
+
+
+def init(p: CCParams) -> BrakeState:
+    return brake_init(p.reaction_time_s)
+
+
+def check(p: CCParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    ahead = ego_ahead(o)
+    lat_clear = lat_gap_m(o) > 0
+    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.length_m / 2
+    large_ttc = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.critical_ttc_s
+    stop = ~ahead & ~lat_clear & large_ttc
+    zero = jnp.zeros_like(o.ego_v_mps)
+    return Check(safe=ahead | lat_clear | large_ttc, stop=stop, cfs=zero, pfs=zero), state
+
+
+def react(p: CCParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    running, counted = count_down(state, o)
+    decel, v_brake = jerk_limited_brake(state, o, p.jerk_mps3, p.max_decel_mps2)
+    v_release = o.ego_v_mps - p.release_decel_mps2 / o.freq_hz
+    new = BrakeState(
+        decel_mps2=jnp.where(running, p.release_decel_mps2, decel),
+        rt_left_s=counted.rt_left_s,
+    )
+    return jnp.where(running, v_release, v_brake), new
+
+
+MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react)

@@ -1,0 +1,63 @@
+"""Reg157: the ALKS regulation's own cut-in criterion.
+
+Source: UN Regulation No. 157, paragraph 5.2.5.2; implemented as in JRC-FSM
+``utility/models.py`` (``Reg157_check_safety_cut_in``, ``Reg157_react``).
+
+check, cut-in: safe when the ego is ahead, or the lateral clearance exceeds
+``lat_safe_dist``, or the time gap ``|gap_long / (v_ego - v_cut)|`` exceeds
+``(v_ego - v_cut) / (2 * max_decel) + reaction_time + ttc_margin``.
+
+react: ``reaction_time`` without braking, then a flat ``max_decel`` (the
+deceleration state is not updated, as in the reference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .base import (
+    BrakeState,
+    Check,
+    Obs,
+    SafetyModel,
+    brake_init,
+    count_down,
+    ego_ahead,
+    lat_gap_m,
+    lon_gap_m,
+    py_max,
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Reg157Params:
+    reaction_time_s: float = 0.35
+    max_decel_mps2: float = 6.0
+    lat_safe_dist_m: float = 0.5
+    ttc_margin_s: float = 0.1
+
+
+def init(p: Reg157Params) -> BrakeState:
+    return brake_init(p.reaction_time_s)
+
+
+def check(p: Reg157Params, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    dv = o.ego_v_mps - o.cut_vx_mps
+    ttc = jnp.abs(lon_gap_m(o) / dv)
+    limit = dv / (2 * p.max_decel_mps2) + p.reaction_time_s + p.ttc_margin_s
+    safe = ego_ahead(o) | (lat_gap_m(o) > p.lat_safe_dist_m) | (ttc > limit)
+    zero = jnp.zeros_like(o.ego_v_mps)
+    return Check(safe=safe, stop=jnp.zeros_like(safe), cfs=zero, pfs=zero), state
+
+
+def react(p: Reg157Params, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    running, counted = count_down(state, o)
+    v_brake = py_max(o.ego_v_mps - p.max_decel_mps2 / o.freq_hz, 0.0)
+    return jnp.where(running, o.ego_v_mps, v_brake), counted
+
+
+MODEL = SafetyModel("Reg157", Reg157Params, init, check, react)

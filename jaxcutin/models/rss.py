@@ -1,0 +1,86 @@
+"""RSS: Responsibility-Sensitive Safety.
+
+Source: S. Shalev-Shwartz, S. Shammah, A. Shashua, "On a formal model of safe
+and scalable self-driving cars", arXiv:1708.06374 (2017); implemented as in
+JRC-FSM ``utility/models.py`` (``RSS_check_safety``, ``RSS_react``).
+
+check: safe when the ego is ahead; unsafe when both the longitudinal gap is
+below RSS's safe distance::
+
+    d_lon = v rt + a_max rt^2 / 2 + (v + rt a_max)^2 / (2 d_max) - v_cut^2 / (2 d_max_cut)
+
+and the lateral clearance is below::
+
+    d_lat = mu + |(2 |v_lat| + a_lat rt) rt / 2| + (|v_lat| + a_lat rt)^2 / (2 a_lat)
+
+with the cut-in car's lateral speed ``v_lat`` and maximum lateral acceleration ``a_lat``.
+
+react: ``reaction_time`` without braking, then the deceleration ramps by
+``jerk`` to ``max_decel``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .base import (
+    BrakeState,
+    Check,
+    Obs,
+    SafetyModel,
+    brake_init,
+    count_down,
+    ego_ahead,
+    jerk_limited_brake,
+    lat_gap_m,
+    lon_gap_m,
+)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RSSParams:
+    reaction_time_s: float = 0.75
+    max_accel_mps2: float = 3.0  # ego's a_max during the reaction time
+    max_brake_mps2: float = 6.0  # ego's d_max in the safe distance
+    cut_max_brake_mps2: float = 6.0  # cut-in car's d_max
+    cut_max_lat_accel_mps2: float = 1.0
+    mu_m: float = 0.3
+    jerk_mps3: float = 12.65
+    max_decel_mps2: float = 0.774 * 9.81
+
+
+def init(p: RSSParams) -> BrakeState:
+    return brake_init(p.reaction_time_s)
+
+
+def check(p: RSSParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    v, rt = o.ego_v_mps, p.reaction_time_s
+    d_lon = (
+        v * rt
+        + p.max_accel_mps2 * (rt * rt) / 2
+        + (v + rt * p.max_accel_mps2) ** 2 / (2 * p.max_brake_mps2)
+        + -(o.cut_vx_mps**2) / (2 * p.cut_max_brake_mps2)
+    )
+    v_lat, a_lat = jnp.abs(o.cut_vy_mps), p.cut_max_lat_accel_mps2
+    d_lat = (
+        p.mu_m
+        + jnp.abs((2 * v_lat + a_lat * rt) * rt / 2)
+        + (v_lat + a_lat * rt) ** 2 / (2 * a_lat)
+    )
+    unsafe = ~ego_ahead(o) & (lon_gap_m(o) < d_lon) & (lat_gap_m(o) < d_lat)
+    zero = jnp.zeros_like(o.ego_v_mps)
+    return Check(safe=~unsafe, stop=jnp.zeros_like(unsafe), cfs=zero, pfs=zero), state
+
+
+def react(p: RSSParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    running, counted = count_down(state, o)
+    decel, v_brake = jerk_limited_brake(state, o, p.jerk_mps3, p.max_decel_mps2)
+    new = BrakeState(jnp.where(running, state.decel_mps2, decel), counted.rt_left_s)
+    return jnp.where(running, o.ego_v_mps, v_brake), new
+
+
+MODEL = SafetyModel("RSS", RSSParams, init, check, react)

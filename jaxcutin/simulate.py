@@ -1,0 +1,322 @@
+"""The cut-in simulator: one pure step, one ``lax.scan`` over time, one ``vmap`` over cases.
+
+The step reproduces JRC-FSM's ``movement.control`` for loop index ``i``:
+
+1. ``check`` the state at ``i``;
+2. safe and never unsafe before: follow the plan (constant speed) within
+   +-``follow_accel / freq`` per step; safe after an earlier unsafe step:
+   hold the speed; unsafe: ``react``, and the ego is unsafe for good;
+3. the crash test on the positions at ``i`` (boxes overlap laterally and
+   longitudinally; type 1 if the ego is ahead, else 2; the flag never clears);
+4. the ego's speed and position at ``i + 1``.
+
+The reference stops a case early when CC_human_driver raises its large-TTC
+flag. Here every case runs the same fixed number of steps and a mask
+(``stopped``) freezes it; after a stop the ego's samples are its original
+constant-speed plan, as the reference's preallocated arrays still hold them,
+and the minimum TTC (computed over all samples, as the reference does after
+its loop) reads those.
+
+Lengths differ per case (``350 + lead_len`` steps); the scan runs the batch's
+longest and masks the rest.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import models as model_registry
+from .models.base import Obs, py_max, py_min
+from .scenario import HORIZON_SAMPLES, CutInCases
+
+MAX_TTC_S = 4.0  # TTC cap of the reference's 2-D TTC
+PAST_TTC_S = 10.0  # TTC where the ego is fully past the cut-in car
+LAT_SPEED_FLOOR_MPS = 0.001  # a lateral speed of exactly 0 counts as this
+
+
+class Lead(NamedTuple):
+    """Lead-in positions relative to the start state, per lead-in sample (padded)."""
+
+    ego_x_m: Any
+    cut_x_m: Any
+    cut_y_m: Any
+
+
+class Carry(NamedTuple):
+    ego_x_m: Any  # the ego's sample at the current index (simulated, or the plan after a stop)
+    ego_v_mps: Any
+    ego_v_prev_mps: Any
+    plan_sum: Any  # running cumsum of the ego's planned speeds (main profile)
+    cut_sum_x: Any  # running cumsums of the cut-in car's speeds (main profile)
+    cut_sum_y: Any
+    model_state: Any
+    was_unsafe: Any
+    stopped: Any
+    crash: Any
+    crash_type: Any
+    cfs_max: Any
+    pfs_max: Any
+    min_ttc_s: Any
+    decel_prev_mps2: Any
+    peak_decel_mps2: Any
+    peak_jerk_mps3: Any
+    first_unsafe_s: Any
+    steps: Any
+
+
+class Outcome(NamedTuple):
+    crash: Any
+    crash_type: Any
+    min_ttc_s: Any
+    pfs: Any
+    cfs: Any
+    peak_decel_mps2: Any
+    peak_jerk_mps3: Any
+    first_unsafe_s: Any
+    steps: Any  # loop steps the reference runs for this case (fewer after an early stop)
+
+
+class TraceRow(NamedTuple):
+    """One loop index of one case (``trace=True``)."""
+
+    valid: Any  # the index exists for this case
+    active: Any  # the control step at this index runs
+    ego_x_m: Any
+    ego_v_mps: Any
+    cut_x_m: Any
+    cut_y_m: Any
+    cut_vy_mps: Any
+    ego_v_next_mps: Any
+    decel_mps2: Any  # the ego's deceleration (m/s^2, positive braking) over this step
+    model_decel_mps2: Any  # the model's deceleration state after the step
+    safe: Any  # this step's check
+    safe_after: Any  # the ego has never been unsafe, after this step
+    crash_after: Any
+    ttc_s: Any
+    gap_long_m: Any
+    gap_lat_m: Any
+    cfs: Any
+    pfs: Any
+
+
+def _reverse_cumsum(terms, count, size):
+    """``cumsum(terms[:count][::-1])[::-1]`` padded to ``size``, summed in the reference's order."""
+    js = jnp.arange(size)
+    masked = jnp.where(js < count, terms, jnp.zeros_like(terms))
+
+    def add(acc, t):
+        acc = acc + t
+        return acc, acc
+
+    _, out = jax.lax.scan(add, jnp.zeros_like(masked[0]), masked, reverse=True)
+    return out
+
+
+def lead_in(c: CutInCases, size: int) -> Lead:
+    """Positions of the lead-in samples before the start state (one case)."""
+    js = jnp.arange(size)
+    ones = jnp.ones(size, dtype=c.ego_v_mps.dtype)
+    lat_speed = js.astype(c.ego_v_mps.dtype) * c.ramp_step_mps
+    return Lead(
+        ego_x_m=_reverse_cumsum(-(c.ego_v_mps * ones) / c.freq_hz, c.lead_len, size),
+        cut_x_m=_reverse_cumsum(-(c.cut_v_mps * ones) / c.freq_hz, c.lead_len, size),
+        cut_y_m=_reverse_cumsum(-lat_speed / c.freq_hz, c.lead_len, size),
+    )
+
+
+def _cut_in_state(c: CutInCases, lead: Lead, carry: Carry, k):
+    """The cut-in car's sample at index ``k``: lead-in, start state, or main profile."""
+    kk = jnp.minimum(k, lead.cut_x_m.shape[0] - 1)
+    in_lead = k < c.lead_len
+    at_start = k == c.lead_len
+    m = k - c.lead_len - 1  # index into the 350-sample main profile
+    lat_main = jnp.where(m < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps))
+    x = jnp.where(
+        in_lead,
+        lead.cut_x_m[kk] + c.cut_x0_m,
+        jnp.where(at_start, c.cut_x0_m, carry.cut_sum_x / c.freq_hz + c.cut_x0_m),
+    )
+    y = jnp.where(
+        in_lead,
+        lead.cut_y_m[kk] + c.cut_y0_m,
+        jnp.where(at_start, c.cut_y0_m, carry.cut_sum_y / c.freq_hz + c.cut_y0_m),
+    )
+    vy = jnp.where(
+        in_lead, k.astype(c.lat_vel_mps.dtype) * c.ramp_step_mps,
+        jnp.where(at_start, -c.lat_vel_mps, lat_main),
+    )
+    return x, y, vy
+
+
+def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
+    """The reference's post-loop 2-D TTC of one sample (capped, with its special values)."""
+    l, w = c.length_m, c.width_m
+    headway_lat = jnp.abs(ego_y - cut_y) - w / 2 - w / 2
+    headway_lon = (cut_x - ego_x) - l / 2 - l / 2
+    rel_lon = ego_v - c.cut_v_mps
+    rel_lat = -cut_vy
+    rel_lat = jnp.where(rel_lat == 0, LAT_SPEED_FLOOR_MPS, rel_lat)
+    ttc_lon = jnp.minimum(headway_lon / rel_lon, MAX_TTC_S)
+    ttc_lon = jnp.where(rel_lon < 0, MAX_TTC_S, ttc_lon)
+    ttc_lon = jnp.where(headway_lon < -l - l, PAST_TTC_S, ttc_lon)
+    ttc_lon = jnp.where((headway_lon > -l - l) & (headway_lon <= 0), 0.0, ttc_lon)
+    ttc_lat = jnp.minimum(headway_lat / rel_lat, MAX_TTC_S)
+    ttc_lat = jnp.where(headway_lat < 0, 0.0, ttc_lat)
+    return jnp.maximum(ttc_lon, ttc_lat)
+
+
+def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
+    """Loop index ``k`` of one case: the TTC sample at ``k`` and the control step ``k -> k+1``."""
+    n_samples = HORIZON_SAMPLES + c.lead_len + 1
+    valid = k < n_samples
+    active = (k < n_samples - 1) & ~carry.stopped
+    cut_x, cut_y, cut_vy = _cut_in_state(c, lead, carry, k)
+    ego_y = jnp.zeros_like(carry.ego_x_m)  # the ego keeps to y = 0
+    ttc = ttc_2d(c, carry.ego_x_m, carry.ego_v_mps, ego_y, cut_x, cut_y, cut_vy)
+    min_ttc = jnp.where(valid, jnp.fmin(carry.min_ttc_s, ttc), carry.min_ttc_s)
+
+    o = Obs(
+        ego_x_m=carry.ego_x_m, ego_y_m=ego_y, ego_v_mps=carry.ego_v_mps,
+        ego_v_prev_mps=carry.ego_v_prev_mps, cut_x_m=cut_x, cut_y_m=cut_y,
+        cut_vx_mps=c.cut_v_mps, cut_vy_mps=cut_vy, length_m=c.length_m, width_m=c.width_m,
+        freq_hz=c.freq_hz,
+    )
+    chk, state_checked = model.check(params, carry.model_state, o)
+    v_react, state_reacted = model.react(params, state_checked, o, chk)
+    v = carry.ego_v_mps
+    step_a = c.follow_accel_mps2 / c.freq_hz
+    v_follow = py_max(py_min(c.ego_v_mps, v + step_a), v - step_a)
+    v_safe = jnp.where(carry.was_unsafe, v, v_follow)
+    v_next = jnp.where(chk.safe, v_safe, v_react)
+    state_next = jax.tree.map(
+        lambda a, b, old: jnp.where(active, jnp.where(chk.safe, a, b), old),
+        state_checked, state_reacted, carry.model_state,
+    )
+
+    overlap = (jnp.abs(ego_y - cut_y) - c.width_m / 2 - c.width_m / 2 < 0) & (
+        jnp.abs(carry.ego_x_m - cut_x) - c.length_m / 2 - c.length_m / 2 < 0
+    )
+    hit = active & overlap
+    crash_type = jnp.where(
+        hit & ~carry.crash, jnp.where(carry.ego_x_m > cut_x, 1, 2), carry.crash_type
+    )
+    unsafe_now = active & ~chk.safe
+    stop_now = active & chk.stop
+    keep_fuzzy = active & ~stop_now  # the reference breaks before taking the step's maxima
+
+    # The next index: the simulated sample, or the ego's plan once the loop has ended.
+    main = k >= c.lead_len  # index k + 1 is in the main profile
+    plan_sum = jnp.where(main, carry.plan_sum + c.ego_v_mps, carry.plan_sum)
+    kn = jnp.minimum(k + 1, lead.ego_x_m.shape[0] - 1)
+    plan_x = jnp.where(
+        k + 1 < c.lead_len,
+        lead.ego_x_m[kn],
+        jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_sum), plan_sum / c.freq_hz),
+    )
+    lat_next = jnp.where(
+        k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
+    )
+    decel = (v - v_next) * c.freq_hz
+    jerk = jnp.abs(decel - carry.decel_prev_mps2) * c.freq_hz
+    t_s = k.astype(v.dtype) / c.freq_hz
+
+    new = Carry(
+        ego_x_m=jnp.where(active, carry.ego_x_m + v_next / c.freq_hz, plan_x),
+        ego_v_mps=jnp.where(active, v_next, c.ego_v_mps),
+        ego_v_prev_mps=v,
+        plan_sum=plan_sum,
+        cut_sum_x=jnp.where(main, carry.cut_sum_x + c.cut_v_mps, carry.cut_sum_x),
+        cut_sum_y=jnp.where(main, carry.cut_sum_y + lat_next, carry.cut_sum_y),
+        model_state=state_next,
+        was_unsafe=carry.was_unsafe | unsafe_now,
+        stopped=carry.stopped | stop_now,
+        crash=carry.crash | hit,
+        crash_type=crash_type,
+        cfs_max=jnp.where(keep_fuzzy, py_max(chk.cfs, carry.cfs_max), carry.cfs_max),
+        pfs_max=jnp.where(keep_fuzzy, py_max(chk.pfs, carry.pfs_max), carry.pfs_max),
+        min_ttc_s=min_ttc,
+        decel_prev_mps2=jnp.where(active, decel, carry.decel_prev_mps2),
+        peak_decel_mps2=jnp.where(active, jnp.maximum(carry.peak_decel_mps2, decel),
+                                  carry.peak_decel_mps2),
+        peak_jerk_mps3=jnp.where(active, jnp.maximum(carry.peak_jerk_mps3, jerk),
+                                 carry.peak_jerk_mps3),
+        first_unsafe_s=jnp.where(unsafe_now & ~carry.was_unsafe, t_s, carry.first_unsafe_s),
+        steps=carry.steps + active.astype(carry.steps.dtype),
+    )
+    row = TraceRow(
+        valid=valid, active=active, ego_x_m=carry.ego_x_m, ego_v_mps=v, cut_x_m=cut_x,
+        cut_y_m=cut_y, cut_vy_mps=cut_vy, ego_v_next_mps=new.ego_v_mps, decel_mps2=decel,
+        model_decel_mps2=getattr(state_next, "decel_mps2", jnp.zeros_like(v)),
+        safe=chk.safe, safe_after=~new.was_unsafe, crash_after=new.crash, ttc_s=ttc,
+        gap_long_m=(cut_x - carry.ego_x_m) - c.length_m / 2 - c.length_m / 2,
+        gap_lat_m=jnp.abs(ego_y - cut_y) - c.width_m / 2 - c.width_m / 2,
+        cfs=chk.cfs, pfs=chk.pfs,
+    )
+    return new, row
+
+
+def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInCases):
+    """One case over the whole horizon: its :class:`Outcome` (and per-step rows if ``trace``)."""
+    model = model_registry.get(model_name)
+    size = max(max_lead, 1)
+    lead = lead_in(c, size)
+    dtype = c.ego_v_mps.dtype
+    zero = jnp.zeros((), dtype)
+    ego_x0 = jnp.where(c.lead_len > 0, lead.ego_x_m[0], zero)
+    init = Carry(
+        ego_x_m=ego_x0, ego_v_mps=c.ego_v_mps, ego_v_prev_mps=c.ego_v_mps,
+        plan_sum=zero, cut_sum_x=zero, cut_sum_y=zero,
+        model_state=model.init(params),
+        was_unsafe=jnp.array(False), stopped=jnp.array(False), crash=jnp.array(False),
+        crash_type=jnp.array(0, jnp.int32), cfs_max=zero, pfs_max=zero,
+        min_ttc_s=jnp.array(jnp.nan, dtype), decel_prev_mps2=zero, peak_decel_mps2=zero,
+        peak_jerk_mps3=zero, first_unsafe_s=jnp.array(jnp.nan, dtype),
+        steps=jnp.array(0, jnp.int32),
+    )
+    n_loop = HORIZON_SAMPLES + max_lead + 1  # samples of the longest case in the batch
+
+    def body(carry, k):
+        new, row = _step(model, params, c, lead, carry, k)
+        return new, (row if trace else None)
+
+    final, rows = jax.lax.scan(body, init, jnp.arange(n_loop))
+    out = Outcome(
+        crash=final.crash, crash_type=final.crash_type, min_ttc_s=final.min_ttc_s,
+        pfs=final.pfs_max, cfs=final.cfs_max, peak_decel_mps2=final.peak_decel_mps2,
+        peak_jerk_mps3=final.peak_jerk_mps3, first_unsafe_s=final.first_unsafe_s,
+        steps=final.steps,
+    )
+    return (out, rows) if trace else out
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _run(model_name: str, max_lead: int, trace: bool, params, cases: CutInCases):
+    return jax.vmap(partial(simulate_case, model_name, max_lead, trace))(params, cases)
+
+
+def broadcast_params(params, n: int, dtype=np.float64):
+    """Every parameter leaf as a per-case host array of shape ``(n,)``.
+
+    Per-case arrays keep divisions exact (see :mod:`jaxcutin.scenario`) and let a
+    sweep vary a parameter across cases.
+    """
+    return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, dtype), (n,)).copy(), params)
+
+
+def run(model_name: str, cases: CutInCases, params=None, trace: bool = False):
+    """Simulate every case of ``cases`` with one model: one jitted, vmapped scan.
+
+    ``params`` defaults to the model's literature defaults; leaves may be scalars
+    or per-case arrays. Returns an :class:`Outcome` of arrays ``(n,)``; with
+    ``trace=True`` also :class:`TraceRow` arrays ``(n, steps)``.
+    """
+    model = model_registry.get(model_name)
+    params = model.params_cls() if params is None else params
+    dtype = np.asarray(cases.ego_v_mps).dtype
+    p = broadcast_params(params, cases.n, dtype)
+    return _run(model_name, cases.max_lead, bool(trace), p, cases)
