@@ -73,6 +73,7 @@ class CutInCases:
     cut_y0_m: np.ndarray
     ramp_step_mps: np.ndarray  # lateral-speed step of the lead-in: -1.5 / freq
     follow_accel_mps2: np.ndarray
+    one: np.ndarray  # 1.0: dividing by it marks a value for XLA to compute once (simulate.py)
 
     @property
     def n(self) -> int:
@@ -228,6 +229,7 @@ def make_cases(df: pd.DataFrame | Mapping[str, np.ndarray], dtype=np.float64) ->
         cut_y0_m=full(CUT_Y0_M),
         ramp_step_mps=full(LAT_ACCEL_MPS2 / FREQ_HZ),
         follow_accel_mps2=full(FOLLOW_ACCEL_MPS2),
+        one=full(1.0),
     )
 
 

@@ -104,6 +104,14 @@ class TraceRow(NamedTuple):
     pfs: Any
 
 
+def _barrier(tree, one):
+    def mat(x):
+        if x.dtype == jnp.bool_:
+            return (jnp.where(x, 1.0, 0.0).astype(one.dtype) / one) != 0
+        return (x / one.astype(x.dtype)).astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return jax.tree.map(mat, tree)
+
+
 def _reverse_cumsum(terms, count, size):
     """``cumsum(terms[:count][::-1])[::-1]`` padded to ``size``, summed in the reference's order."""
     js = jnp.arange(size)
@@ -129,26 +137,32 @@ def lead_in(c: CutInCases, size: int) -> Lead:
     )
 
 
-def _cut_in_state(c: CutInCases, lead: Lead, carry: Carry, k):
-    """The cut-in car's sample at index ``k``: lead-in, start state, or main profile."""
-    kk = jnp.minimum(k, lead.cut_x_m.shape[0] - 1)
+class LeadSample(NamedTuple):
+    """Lead-in values at index ``k`` (cut-in position) and ``k + 1`` (the ego's plan)."""
+
+    cut_x_m: Any
+    cut_y_m: Any
+    ego_x_next_m: Any
+
+
+def _cut_in_state(c: CutInCases, lead: LeadSample | None, carry: Carry, k):
+    """The cut-in car's sample at index ``k``: lead-in, start state, or main profile.
+
+    ``lead`` is None in the scan's second phase, where every case is past its lead-in.
+    """
+    m = k - c.lead_len - 1  # index into the 350-sample main profile
+    vy = jnp.where(m < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps))
+    x = carry.cut_sum_x / c.freq_hz + c.cut_x0_m
+    y = carry.cut_sum_y / c.freq_hz + c.cut_y0_m
+    if lead is None:
+        return x, y, vy
     in_lead = k < c.lead_len
     at_start = k == c.lead_len
-    m = k - c.lead_len - 1  # index into the 350-sample main profile
-    lat_main = jnp.where(m < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps))
-    x = jnp.where(
-        in_lead,
-        lead.cut_x_m[kk] + c.cut_x0_m,
-        jnp.where(at_start, c.cut_x0_m, carry.cut_sum_x / c.freq_hz + c.cut_x0_m),
-    )
-    y = jnp.where(
-        in_lead,
-        lead.cut_y_m[kk] + c.cut_y0_m,
-        jnp.where(at_start, c.cut_y0_m, carry.cut_sum_y / c.freq_hz + c.cut_y0_m),
-    )
+    x = jnp.where(in_lead, lead.cut_x_m + c.cut_x0_m, jnp.where(at_start, c.cut_x0_m, x))
+    y = jnp.where(in_lead, lead.cut_y_m + c.cut_y0_m, jnp.where(at_start, c.cut_y0_m, y))
     vy = jnp.where(
         in_lead, k.astype(c.lat_vel_mps.dtype) * c.ramp_step_mps,
-        jnp.where(at_start, -c.lat_vel_mps, lat_main),
+        jnp.where(at_start, -c.lat_vel_mps, vy),
     )
     return x, y, vy
 
@@ -170,12 +184,14 @@ def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
     return jnp.maximum(ttc_lon, ttc_lat)
 
 
-def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
+def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k):
     """Loop index ``k`` of one case: the TTC sample at ``k`` and the control step ``k -> k+1``."""
     n_samples = HORIZON_SAMPLES + c.lead_len + 1
     valid = k < n_samples
     active = (k < n_samples - 1) & ~carry.stopped
-    cut_x, cut_y, cut_vy = _cut_in_state(c, lead, carry, k)
+    # Barriers make XLA compute shared values once; without them each consumer fusion
+    # recomputes its whole producer chain (the model's check, several times a step).
+    cut_x, cut_y, cut_vy = _barrier(_cut_in_state(c, lead, carry, k), c.one)
     ego_y = jnp.zeros_like(carry.ego_x_m)  # the ego keeps to y = 0
     ttc = ttc_2d(c, carry.ego_x_m, carry.ego_v_mps, ego_y, cut_x, cut_y, cut_vy)
     min_ttc = jnp.where(valid, jnp.fmin(carry.min_ttc_s, ttc), carry.min_ttc_s)
@@ -186,7 +202,7 @@ def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
         cut_vx_mps=c.cut_v_mps, cut_vy_mps=cut_vy, length_m=c.length_m, width_m=c.width_m,
         freq_hz=c.freq_hz,
     )
-    chk, state_checked = model.check(params, carry.model_state, o)
+    chk, state_checked = _barrier(model.check(params, carry.model_state, o), c.one)
     v_react, state_reacted = model.react(params, state_checked, o, chk)
     v = carry.ego_v_mps
     step_a = c.follow_accel_mps2 / c.freq_hz
@@ -197,6 +213,8 @@ def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
         lambda a, b, old: jnp.where(active, jnp.where(chk.safe, a, b), old),
         state_checked, state_reacted, carry.model_state,
     )
+
+    v_next, state_next = _barrier((v_next, state_next), c.one)
 
     overlap = (jnp.abs(ego_y - cut_y) - c.width_m / 2 - c.width_m / 2 < 0) & (
         jnp.abs(carry.ego_x_m - cut_x) - c.length_m / 2 - c.length_m / 2 < 0
@@ -212,12 +230,13 @@ def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
     # The next index: the simulated sample, or the ego's plan once the loop has ended.
     main = k >= c.lead_len  # index k + 1 is in the main profile
     plan_sum = jnp.where(main, carry.plan_sum + c.ego_v_mps, carry.plan_sum)
-    kn = jnp.minimum(k + 1, lead.ego_x_m.shape[0] - 1)
-    plan_x = jnp.where(
-        k + 1 < c.lead_len,
-        lead.ego_x_m[kn],
-        jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_sum), plan_sum / c.freq_hz),
-    )
+    plan_x = plan_sum / c.freq_hz
+    if lead is not None:
+        plan_x = jnp.where(
+            k + 1 < c.lead_len,
+            lead.ego_x_next_m,
+            jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_x), plan_x),
+        )
     lat_next = jnp.where(
         k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
     )
@@ -263,8 +282,7 @@ def _step(model, params, c: CutInCases, lead: Lead, carry: Carry, k):
 def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInCases):
     """One case over the whole horizon: its :class:`Outcome` (and per-step rows if ``trace``)."""
     model = model_registry.get(model_name)
-    size = max(max_lead, 1)
-    lead = lead_in(c, size)
+    lead = lead_in(c, max_lead + 1)
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
     ego_x0 = jnp.where(c.lead_len > 0, lead.ego_x_m[0], zero)
@@ -278,13 +296,26 @@ def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInC
         peak_jerk_mps3=zero, first_unsafe_s=jnp.array(jnp.nan, dtype),
         steps=jnp.array(0, jnp.int32),
     )
-    n_loop = HORIZON_SAMPLES + max_lead + 1  # samples of the longest case in the batch
+    # Phase 1 covers every lead-in (indices 0..max_lead), phase 2 the rest, where
+    # every case is in its main profile and the lead-in selects drop out.
+    n_lead = max_lead + 1
+    ego_next = jnp.concatenate([lead.ego_x_m[1:], jnp.zeros((1,), dtype)])
 
-    def body(carry, k):
-        new, row = _step(model, params, c, lead, carry, k)
+    def lead_body(carry, xs):
+        k, cut_x, cut_y, ego_x_next = xs
+        new, row = _step(model, params, c, LeadSample(cut_x, cut_y, ego_x_next), carry, k)
         return new, (row if trace else None)
 
-    final, rows = jax.lax.scan(body, init, jnp.arange(n_loop))
+    def main_body(carry, k):
+        new, row = _step(model, params, c, None, carry, k)
+        return new, (row if trace else None)
+
+    ks = jnp.arange(n_lead)
+    carry, rows_lead = jax.lax.scan(lead_body, init, (ks, lead.cut_x_m, lead.cut_y_m, ego_next))
+    final, rows_main = jax.lax.scan(main_body, carry, jnp.arange(n_lead, n_lead + HORIZON_SAMPLES))
+    rows = (
+        jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rows_lead, rows_main) if trace else None
+    )
     out = Outcome(
         crash=final.crash, crash_type=final.crash_type, min_ttc_s=final.min_ttc_s,
         pfs=final.pfs_max, cfs=final.cfs_max, peak_decel_mps2=final.peak_decel_mps2,
