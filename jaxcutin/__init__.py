@@ -1,4 +1,8 @@
-"""jaxcutin: JRC-FSM's cut-in evaluation of safety models as one batched JAX scan."""
+"""jaxcutin: JRC-FSM's cut-in evaluation of safety models as one batched JAX scan.
+
+Importing jaxcutin enables float64 in JAX and keeps XLA from fusing
+multiply-adds (see :mod:`jaxcutin._config`); import it before running JAX code.
+"""
 
 from ._config import configure_jax, configure_xla_flags
 
@@ -6,6 +10,7 @@ configure_xla_flags()
 configure_jax()
 
 from . import models, scenario, simulate  # noqa: E402
+from .api import crash_table, summary, sweep, trace  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["models", "scenario", "simulate"]
+__all__ = ["crash_table", "models", "scenario", "simulate", "summary", "sweep", "trace"]

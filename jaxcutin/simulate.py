@@ -339,6 +339,20 @@ def broadcast_params(params, n: int, dtype=np.float64):
     return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, dtype), (n,)).copy(), params)
 
 
+def _prepare(model_name: str, cases: CutInCases, params):
+    model = model_registry.get(model_name)
+    params = model.params_cls() if params is None else params
+    dtype = np.asarray(cases.ego_v_mps).dtype
+    return broadcast_params(params, cases.n, dtype)
+
+
+def compile_run(model_name: str, cases: CutInCases, params=None, trace: bool = False):
+    """Ahead-of-time compile of :func:`run`: ``(compiled, args)``; ``compiled(*args)`` runs it."""
+    p = _prepare(model_name, cases, params)
+    static = (model_name, cases.max_lead, bool(trace))
+    return _run.lower(*static, p, cases).compile(), (p, cases)
+
+
 def run(model_name: str, cases: CutInCases, params=None, trace: bool = False):
     """Simulate every case of ``cases`` with one model: one jitted, vmapped scan.
 
@@ -346,8 +360,4 @@ def run(model_name: str, cases: CutInCases, params=None, trace: bool = False):
     or per-case arrays. Returns an :class:`Outcome` of arrays ``(n,)``; with
     ``trace=True`` also :class:`TraceRow` arrays ``(n, steps)``.
     """
-    model = model_registry.get(model_name)
-    params = model.params_cls() if params is None else params
-    dtype = np.asarray(cases.ego_v_mps).dtype
-    p = broadcast_params(params, cases.n, dtype)
-    return _run(model_name, cases.max_lead, bool(trace), p, cases)
+    return _run(model_name, cases.max_lead, bool(trace), _prepare(model_name, cases, params), cases)

@@ -1,0 +1,182 @@
+"""The user-facing API: sweep grids or arbitrary cases, trace chosen cases.
+
+Numerics live in :mod:`jaxcutin.simulate`; this module turns frames into
+per-case leaves, calls one compiled scan per model, and turns the outcome
+arrays back into a :class:`pandas.DataFrame`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from . import models as model_registry
+from . import scenario as sc
+from . import simulate
+
+SCENARIOS = ("cut_in",)
+DTYPES = {"float64": np.float64, "float32": np.float32}
+
+RESULT_COLUMNS = [
+    "model", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
+    "crash", "crash_type", "min_ttc", "pfs", "cfs",
+    "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
+]
+
+
+def check_scenario(scenario: str) -> None:
+    if scenario not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {list(SCENARIOS)}; got {scenario!r}")
+
+
+def check_dtype(dtype) -> type:
+    key = np.dtype(dtype).name if not isinstance(dtype, str) else dtype
+    if key not in DTYPES:
+        raise ValueError(f"dtype must be one of {list(DTYPES)}; got {dtype!r}")
+    return DTYPES[key]
+
+
+def _check_params(names: list[str], params: Mapping | None) -> dict:
+    params = dict(params or {})
+    for name, p in params.items():
+        model = model_registry.get(name)
+        if not isinstance(p, model.params_cls):
+            raise TypeError(
+                f"params[{name!r}] must be a {model.params_cls.__name__}, got {type(p).__name__}"
+            )
+    return {n: params.get(n, model_registry.get(n).params_cls()) for n in names}
+
+
+def case_frame(speed_range: str = "all", cases: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The cases of a sweep: the reference grids (low first), or validated user cases."""
+    if cases is not None:
+        frame = sc.validate_cases(cases).reset_index(drop=True)
+        frame.insert(0, "speed_range", "custom")
+        return frame
+    return pd.concat([sc.grid_frame(r) for r in sc.speed_ranges(speed_range)], ignore_index=True)
+
+
+def _outcome_frame(model: str, frame: pd.DataFrame, out: simulate.Outcome) -> pd.DataFrame:
+    writes_fuzzy = model_registry.get(model).writes_fuzzy
+    res = frame.copy()
+    res.insert(0, "model", model)
+    res["crash"] = np.asarray(out.crash)
+    res["crash_type"] = np.asarray(out.crash_type).astype(np.int64)
+    res["min_ttc"] = np.asarray(out.min_ttc_s, dtype=np.float64)
+    nan = np.full(len(frame), np.nan)
+    res["pfs"] = np.asarray(out.pfs, dtype=np.float64) if writes_fuzzy else nan
+    res["cfs"] = np.asarray(out.cfs, dtype=np.float64) if writes_fuzzy else nan
+    res["peak_decel_mps2"] = np.asarray(out.peak_decel_mps2, dtype=np.float64)
+    res["peak_jerk_mps3"] = np.asarray(out.peak_jerk_mps3, dtype=np.float64)
+    res["first_unsafe_s"] = np.asarray(out.first_unsafe_s, dtype=np.float64)
+    return res[RESULT_COLUMNS]
+
+
+def sweep(
+    scenario: str = "cut_in",
+    speed_range: str = "all",
+    models: Iterable[str] | str = ("FSM", "RSS", "CC_human_driver", "Reg157"),
+    cases: pd.DataFrame | None = None,
+    params: Mapping | None = None,
+    dtype: str = "float64",
+    progress: Callable[[str], None] | None = None,
+) -> pd.DataFrame:
+    """Run every case with every model; one row per (model, case).
+
+    Parameters
+    ----------
+    scenario: ``"cut_in"``.
+    speed_range: ``"low"``, ``"high"`` or ``"all"`` (both reference grids, 29,970 cases).
+    models: names from :data:`jaxcutin.models.REGISTRY`, a comma-separated string, or ``"all"``.
+    cases: instead of a grid, a frame with columns ``ego_kmh, cut_in_kmh, long_dist, lat_vel``
+        (any values in :data:`jaxcutin.scenario.RANGES`); ``speed_range`` is then "custom".
+    params: ``{model name: its params dataclass}`` to replace the literature defaults.
+    dtype: ``"float64"`` (default, equal to the reference) or ``"float32"``.
+    progress: called with one line per model (for example ``print``).
+
+    Returns a frame with :data:`RESULT_COLUMNS`; ``df.attrs["timing"]`` holds each
+    model's compile and run seconds.
+    """
+    check_scenario(scenario)
+    names = model_registry.resolve(models)
+    np_dtype = check_dtype(dtype)
+    frame = case_frame(speed_range, cases)
+    all_params = _check_params(names, params)
+    leaves = sc.make_cases(frame, dtype=np_dtype)
+
+    parts, timing = [], {}
+    for name in names:
+        t0 = time.perf_counter()
+        fn, args = simulate.compile_run(name, leaves, all_params[name])
+        t1 = time.perf_counter()
+        out = fn(*args)
+        out.crash.block_until_ready()
+        t2 = time.perf_counter()
+        timing[name] = {"compile_s": t1 - t0, "run_s": t2 - t1}
+        if progress:
+            progress(
+                f"{name}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases in {t2 - t1:.2f} s"
+            )
+        parts.append(_outcome_frame(name, frame, out))
+    result = pd.concat(parts, ignore_index=True)
+    result.attrs["timing"] = timing
+    return result
+
+
+def trace(
+    model: str,
+    ego_kmh: float,
+    cut_in_kmh: float,
+    long_dist: float,
+    lat_vel: float,
+    params=None,
+    dtype: str = "float64",
+) -> tuple[pd.DataFrame, dict]:
+    """Per-step trace of one case and its outcome (the same numbers a sweep gives)."""
+    model_registry.get(model)
+    np_dtype = check_dtype(dtype)
+    frame = sc.validate_cases(
+        pd.DataFrame(
+            {"ego_kmh": [ego_kmh], "cut_in_kmh": [cut_in_kmh], "long_dist": [long_dist],
+             "lat_vel": [lat_vel]}
+        )
+    )
+    leaves = sc.make_cases(frame, dtype=np_dtype)
+    out, rows = simulate.run(model, leaves, params, trace=True)
+    rows = {k: np.asarray(v)[0] for k, v in rows._asdict().items()}
+    valid = rows.pop("valid")
+    freq = sc.FREQ_HZ
+    steps = np.arange(valid.shape[0])
+    df = pd.DataFrame({"step": steps, "time_s": steps / freq, **rows})[valid]
+    df = df.reset_index(drop=True)
+    df["jerk_mps3"] = np.where(
+        df["active"], np.diff(df["decel_mps2"].where(df["active"], 0.0), prepend=0.0) * freq, 0.0
+    )
+    df.loc[~df["active"], ["decel_mps2", "jerk_mps3"]] = np.nan
+    outcome = _outcome_frame(model, frame.assign(speed_range="custom"), out).iloc[0].to_dict()
+    return df, outcome
+
+
+def crash_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Crash % by model (rows) and speed range (columns), as the paper's first table."""
+    g = results.groupby(["model", "speed_range"], sort=False)["crash"].mean().mul(100)
+    return g.unstack("speed_range")
+
+
+def summary(results: pd.DataFrame) -> pd.DataFrame:
+    """Per (model, speed range, ego, cut-in): cases, crashes, crash %, mean minTTC of non-crashes."""
+    keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
+    g = results.groupby(keys, sort=False)
+    out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()
+    out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
+    safe = results[~results["crash"]].groupby(keys, sort=False)["min_ttc"].mean()
+    out = out.merge(safe.rename("avg_min_ttc").reset_index(), on=keys, how="left")
+    return out
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

@@ -1,0 +1,166 @@
+"""``jaxcutin`` command line: ``sweep`` and ``one-case``.
+
+Arguments are checked (names, ranges, a writable ``--out``) before anything is
+compiled; errors print one line naming the parameter and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import pandas as pd
+
+from . import io
+from . import models as model_registry
+from . import scenario as sc
+from . import api as sw
+
+
+class UsageError(ValueError):
+    pass
+
+
+def _err(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="jaxcutin",
+        description="JRC-FSM cut-in scenarios and safety models as one batched JAX scan.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sweep", help="run the reference grids (or a file of cases) for models")
+    s.add_argument("--scenario", default="cut_in", help="scenario family (cut_in)")
+    s.add_argument("--range", dest="speed_range", default="all",
+                   help="grid: low (15,930 cases), high (14,040) or all")
+    s.add_argument("--models", default="FSM,RSS,CC_human_driver,Reg157",
+                   help="comma-separated model names, or 'all' "
+                        f"({', '.join(model_registry.REGISTRY)})")
+    s.add_argument("--cases", help="CSV of cases (ego_kmh,cut_in_kmh,long_dist,lat_vel) "
+                                   "instead of a grid; writes OUT/cases_results.csv")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+
+    o = sub.add_parser("one-case", help="one case, with a per-step trace")
+    o.add_argument("--model", required=True)
+    o.add_argument("--ego-speed", type=float, required=True, help="ego speed, km/h")
+    o.add_argument("--cut-in-speed", type=float, required=True, help="cut-in speed, km/h")
+    o.add_argument("--lateral-speed", type=float, required=True,
+                   help="cut-in car's lateral speed towards the ego lane, m/s (>= 0)")
+    o.add_argument("--front-distance", type=float, required=True,
+                   help="initial gap between the bumpers, m")
+    o.add_argument("--out", help="write the per-step trace to this CSV file")
+    o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+    return p
+
+
+def _read_cases(path: str) -> pd.DataFrame:
+    try:
+        return pd.read_csv(path)
+    except FileNotFoundError:
+        raise UsageError(f"--cases {path!r}: no such file") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise UsageError(f"--cases {path!r} is not a readable CSV: {e}") from None
+
+
+def _print_table(results: pd.DataFrame) -> None:
+    table = sw.crash_table(results).round(2)
+    table.columns.name = None
+    print("Crash % by model and speed range:")
+    print(table.to_string())
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    t_start = time.perf_counter()
+    try:
+        sw.check_scenario(a.scenario)
+        ranges = sc.speed_ranges(a.speed_range)
+        names = model_registry.resolve(a.models)
+        sw.check_dtype(a.dtype)
+        cases = None
+        if a.cases:
+            cases = sc.validate_cases(_read_cases(a.cases))
+        out = io.check_out_dir(a.out)
+    except (ValueError, TypeError) as e:
+        raise UsageError(str(e)) from None
+
+    what = f"{len(cases):,} cases from {a.cases}" if cases is not None else "+".join(ranges)
+    _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
+    results = sw.sweep(
+        scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
+        dtype=a.dtype, progress=_err,
+    )
+    timing = results.attrs["timing"]
+    if cases is not None:
+        path = io.write_csv_atomic(results, out / "cases_results.csv")
+        _err(f"wrote {path}")
+    else:
+        n = io.write_jrc_layout(results, out)
+        io.write_csv_atomic(sw.summary(results), out / "summary.csv")
+        io.write_csv_atomic(results, out / "results.csv")
+        _err(f"wrote {n} JRC-layout files, summary.csv and results.csv under {out}")
+    _print_table(results)
+    compile_s = sum(t["compile_s"] for t in timing.values())
+    run_s = sum(t["run_s"] for t in timing.values())
+    print(
+        f"compile {compile_s:.2f} s, run {run_s:.2f} s "
+        f"({len(results):,} model-cases), total {time.perf_counter() - t_start:.2f} s"
+    )
+    return 0
+
+
+def cmd_one_case(a: argparse.Namespace) -> int:
+    try:
+        model_registry.get(a.model)
+        sw.check_dtype(a.dtype)
+        sc.validate_one(ego_kmh=a.ego_speed, cut_in_kmh=a.cut_in_speed,
+                        long_dist=a.front_distance, lat_vel=a.lateral_speed)
+        out = io.check_out_file(a.out) if a.out else None
+    except ValueError as e:
+        msg = str(e)
+        for name, flag in (("ego_kmh", "--ego-speed"), ("cut_in_kmh", "--cut-in-speed"),
+                           ("long_dist", "--front-distance"), ("lat_vel", "--lateral-speed")):
+            msg = msg.replace(name, f"{flag} ({name})")
+        raise UsageError(msg.replace("; row 0 has", "; got")) from None
+
+    df, outcome = sw.trace(a.model, a.ego_speed, a.cut_in_speed, a.front_distance,
+                           a.lateral_speed, dtype=a.dtype)
+    print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
+          f"gap {a.front_distance:g} m, lateral {a.lateral_speed:g} m/s")
+    crash = "yes (type %d)" % outcome["crash_type"] if outcome["crash"] else "no"
+    print(f"crash: {crash}")
+    print(f"minTTC: {outcome['min_ttc']:.3f} s")
+    fu = outcome["first_unsafe_s"]
+    print("first unsafe step: " + ("never" if pd.isna(fu) else f"t = {fu:.1f} s"))
+    print(f"peak deceleration: {outcome['peak_decel_mps2']:.2f} m/s^2, "
+          f"peak jerk: {outcome['peak_jerk_mps3']:.2f} m/s^3")
+    if a.model == "FSM":
+        print(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
+    print(f"steps run: {int(df['active'].sum())} of {len(df) - 1}")
+    if out is not None:
+        io.write_csv_atomic(df, out)
+        print(f"wrote {len(df)} steps to {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "sweep":
+            return cmd_sweep(args)
+        return cmd_one_case(args)
+    except UsageError as e:
+        _err(f"jaxcutin {args.command}: error: {e}")
+        return 2
+    except KeyboardInterrupt:
+        _err("interrupted; no partial file was left behind")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+

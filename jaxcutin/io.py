@@ -1,0 +1,82 @@
+"""Output files: JRC-FSM's folder layout, summaries, all written atomically.
+
+Every file is first written to a temporary file in its target folder and then
+renamed over the target, so an interrupted sweep leaves either the old file or
+the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import pandas as pd
+
+JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC",
+               "pfs": "PFS", "cfs": "CFS"}
+
+
+def check_out_dir(path: str | os.PathLike) -> Path:
+    """Create ``path`` if needed and prove it writable; raise ``ValueError`` naming it if not."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".jaxcutin-probe-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"--out {str(out)!r} cannot be written: {e.strerror or e}") from None
+    return out
+
+
+def check_out_file(path: str | os.PathLike) -> Path:
+    """Check that ``path`` can be created as a file (its folder exists or can be made)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"--out {str(p)!r} is a folder; give a file name such as trace.csv")
+    check_out_dir(p.parent if str(p.parent) else ".")
+    return p
+
+
+def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Path:
+    """``df.to_csv(path)`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            df.to_csv(f, index=False, **kwargs)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def jrc_frames(results: pd.DataFrame):
+    """``(relative path, frame)`` per (model, grid, ego, cut-in) in JRC-FSM's layout.
+
+    ``cut_in_{low,high}_speed/{model}_{ego}_{cut}.csv`` with the reference's header
+    ``long_dist,lat_vel,Crash,Crash type,minTTC`` (``,PFS,CFS`` for FSM).
+    """
+    grid = results[results["speed_range"].isin(["low", "high"])]
+    keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
+    for (model, rng, ego, cut), g in grid.groupby(keys, sort=False):
+        cols = ["long_dist", "lat_vel", "crash", "crash_type", "min_ttc"]
+        if model == "FSM":
+            cols += ["pfs", "cfs"]
+        frame = g[cols].rename(columns=JRC_COLUMNS)
+        yield Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv", frame
+
+
+def write_jrc_layout(results: pd.DataFrame, out: Path) -> int:
+    """Write every grid file of ``results`` under ``out``; return how many."""
+    n = 0
+    for rel, frame in jrc_frames(results):
+        write_csv_atomic(frame, out / rel)
+        n += 1
+    return n
