@@ -111,9 +111,9 @@ def sweep(
     parts, timing = [], {}
     for name in names:
         t0 = time.perf_counter()
-        fn, args = simulate.compile_run(name, leaves, all_params[name])
+        execute = simulate.prepare(name, leaves, all_params[name])
         t1 = time.perf_counter()
-        out = fn(*args)
+        out = execute()
         out.crash.block_until_ready()
         t2 = time.perf_counter()
         timing[name] = {"compile_s": t1 - t0, "run_s": t2 - t1}
@@ -168,7 +168,7 @@ def crash_table(results: pd.DataFrame) -> pd.DataFrame:
 
 
 def summary(results: pd.DataFrame) -> pd.DataFrame:
-    """Per (model, speed range, ego, cut-in): cases, crashes, crash %, mean minTTC of non-crashes."""
+    """Per (model, range, ego, cut-in): cases, crashes, crash %, mean minTTC of non-crashes."""
     keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
     g = results.groupby(keys, sort=False)
     out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()

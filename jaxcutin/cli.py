@@ -12,10 +12,10 @@ import time
 
 import pandas as pd
 
+from . import api as sw
 from . import io
 from . import models as model_registry
 from . import scenario as sc
-from . import api as sw
 
 
 class UsageError(ValueError):
@@ -131,7 +131,7 @@ def cmd_one_case(a: argparse.Namespace) -> int:
                            a.lateral_speed, dtype=a.dtype)
     print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
           f"gap {a.front_distance:g} m, lateral {a.lateral_speed:g} m/s")
-    crash = "yes (type %d)" % outcome["crash_type"] if outcome["crash"] else "no"
+    crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"
     print(f"crash: {crash}")
     print(f"minTTC: {outcome['min_ttc']:.3f} s")
     fu = outcome["first_unsafe_s"]

@@ -164,7 +164,8 @@ def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
         if not ok.all():
             row = int(np.flatnonzero(~ok)[0])
             raise ValueError(
-                f"{name} must be finite and in {_describe(name)}; row {row} has {values[row]!r}"
+                f"{name} must be finite and in {_describe(name)}; "
+                f"row {row} has {float(values[row])!r}"
             )
         out[name] = values
     slower = out["cut_in_kmh"].to_numpy() < out["ego_kmh"].to_numpy()
@@ -172,8 +173,8 @@ def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
         row = int(np.flatnonzero(~slower)[0])
         raise ValueError(
             "cut_in_kmh must be below ego_kmh (the cut-in car is the slower one); "
-            f"row {row} has cut_in_kmh={out['cut_in_kmh'].iloc[row]!r}, "
-            f"ego_kmh={out['ego_kmh'].iloc[row]!r}"
+            f"row {row} has cut_in_kmh={float(out['cut_in_kmh'].iloc[row])!r}, "
+            f"ego_kmh={float(out['ego_kmh'].iloc[row])!r}"
         )
     return out
 

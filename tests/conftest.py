@@ -1,0 +1,38 @@
+"""Shared fixtures: the reference outputs (tests/data, copied from JRC-FSM runs) and one sweep."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import jaxcutin
+
+DATA = Path(__file__).parent / "data"
+KEYS = ["model", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
+BASELINES = ["FSM", "RSS", "CC_human_driver", "Reg157"]
+
+
+@pytest.fixture(scope="session")
+def reference() -> pd.DataFrame:
+    """JRC-FSM's outcomes: the whole low grid and the 90/10 pair of the high grid."""
+    low = pd.read_csv(DATA / "cut_in_low.csv.gz").assign(speed_range="low")
+    high = pd.read_csv(DATA / "cut_in_high_90_10.csv.gz").assign(speed_range="high")
+    return pd.concat([low, high], ignore_index=True)
+
+
+@pytest.fixture(scope="session")
+def reference_traces() -> pd.DataFrame:
+    return pd.read_csv(DATA / "cut_in_traces.csv.gz")
+
+
+@pytest.fixture(scope="session")
+def paper_tables() -> pd.DataFrame:
+    return pd.read_csv(DATA / "paper_tables.csv")
+
+
+@pytest.fixture(scope="session")
+def grid_results() -> pd.DataFrame:
+    """Both grids, the four baselines: one sweep for the whole session."""
+    return jaxcutin.sweep(scenario="cut_in", speed_range="all", models=BASELINES)

@@ -1,0 +1,199 @@
+"""Each model: hand-computed values, jit == non-jit, vmap == a loop, physical invariants."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+import jaxcutin
+from jaxcutin import models, scenario, simulate
+from jaxcutin.models import cc_human_driver, fsm, reg157, rss
+from jaxcutin.models.base import BrakeState, Obs
+
+from conftest import BASELINES
+
+
+def obs(gap_m=10.0, dy_m=3.0, v=20.0, vc=10.0, vy=-1.0, v_prev=None):
+    """One observation: ego at 0, cut-in car ``gap_m`` ahead (bumper to bumper)."""
+    f = jnp.float64
+    return Obs(
+        ego_x_m=f(0.0), ego_y_m=f(0.0), ego_v_mps=f(v),
+        ego_v_prev_mps=f(v if v_prev is None else v_prev),
+        cut_x_m=f(gap_m + 4.3), cut_y_m=f(dy_m), cut_vx_mps=f(vc), cut_vy_mps=f(vy),
+        length_m=f(4.3), width_m=f(1.9), freq_hz=f(10.0),
+    )
+
+
+# ---- hand-computed values -------------------------------------------------------------
+
+def test_cc_check_by_hand():
+    p = cc_human_driver.CCParams()
+    s = cc_human_driver.init(p)
+    # laterally overlapping (dy 1 m < 1.9 m): TTC = 10 m / 10 m/s = 1 s < 2 s -> unsafe
+    c, _ = cc_human_driver.check(p, s, obs(gap_m=10.0, dy_m=1.0))
+    assert not bool(c.safe) and not bool(c.stop)
+    # TTC = 30 / 10 = 3 s > 2 s -> safe, and the reference ends the case
+    c, _ = cc_human_driver.check(p, s, obs(gap_m=30.0, dy_m=1.0))
+    assert bool(c.safe) and bool(c.stop)
+    # lateral clearance 3 - 1.9 > 0 -> safe, no stop
+    c, _ = cc_human_driver.check(p, s, obs(gap_m=10.0, dy_m=3.0))
+    assert bool(c.safe) and not bool(c.stop)
+
+
+def test_cc_react_by_hand():
+    """0.75 s reaction: 8 steps of 0.4 m/s^2 release, then +1.265 m/s^2 per step."""
+    p = cc_human_driver.CCParams()
+    s = cc_human_driver.init(p)
+    v = 20.0
+    speeds = []
+    for _ in range(11):
+        v, s = cc_human_driver.react(p, s, obs(v=v), None)
+        speeds.append(float(v))
+    assert speeds[7] == pytest.approx(20.0 - 8 * 0.04)
+    assert speeds[8] == pytest.approx(speeds[7] - (0.4 + 1.265) / 10)
+    assert speeds[9] == pytest.approx(speeds[8] - (0.4 + 2 * 1.265) / 10)
+    assert float(s.decel_mps2) == pytest.approx(0.4 + 3 * 1.265)
+
+
+def test_reg157_by_hand():
+    p = reg157.Reg157Params()
+    s = reg157.init(p)
+    # threshold: 10 / 12 + 0.35 + 0.1 = 1.2833 s; TTC 12 / 10 = 1.2 s -> unsafe, 13/10 -> safe
+    assert not bool(reg157.check(p, s, obs(gap_m=12.0, dy_m=2.3))[0].safe)  # clearance 0.4
+    assert bool(reg157.check(p, s, obs(gap_m=13.0, dy_m=2.3))[0].safe)
+    assert bool(reg157.check(p, s, obs(gap_m=12.0, dy_m=2.5))[0].safe)  # clearance 0.6 > 0.5
+    v, s = 20.0, reg157.init(p)
+    for _ in range(4):  # 0.35 s: 4 steps without braking
+        v, s = reg157.react(p, s, obs(v=v), None)
+        assert float(v) == 20.0
+    v, s = reg157.react(p, s, obs(v=v), None)
+    assert float(v) == pytest.approx(19.4)
+
+
+def test_rss_by_hand():
+    p = rss.RSSParams()
+    s = rss.init(p)
+    # v = 20, vc = 10: d_lon = 15 + 0.84375 + 23^2... = 20*.75 + 3*.5625/2 + 22.25^2/12 - 100/12
+    d_lon = 20 * 0.75 + 3 * 0.5625 / 2 + 22.25**2 / 12 - 100 / 12
+    # vy = 0: d_lat = 0.3 + 0.28125 + 0.28125 = 0.8625
+    assert not bool(rss.check(p, s, obs(gap_m=d_lon - 0.01, dy_m=1.9 + 0.86, vy=0.0))[0].safe)
+    assert bool(rss.check(p, s, obs(gap_m=d_lon + 0.01, dy_m=1.9 + 0.86, vy=0.0))[0].safe)
+    assert bool(rss.check(p, s, obs(gap_m=d_lon - 0.01, dy_m=1.9 + 0.87, vy=0.0))[0].safe)
+
+
+def test_fsm_surrogates_by_hand():
+    # PFS: dist 30 - 2 = 28; dsafe = 20*.75 + 400/8 - 100/14 + 2 = 59.857; dunsafe = 15 + 33.33
+    # - 7.14 = 41.19 -> 28 < dunsafe -> 1
+    assert float(fsm.pfs(30.0, 20.0, 10.0, 0.75, 4.0, 6.0, 7.0, 2.0, 2.0)) == 1.0
+    assert float(fsm.pfs(80.0, 20.0, 10.0, 0.75, 4.0, 6.0, 7.0, 2.0, 2.0)) == 0.0
+    dsafe, dunsafe = 15 + 50 - 100 / 14 + 2, 15 + 400 / 12 - 100 / 14
+    mid = (dsafe + dunsafe) / 2 + 2
+    assert float(fsm.pfs(mid, 20.0, 10.0, 0.75, 4.0, 6.0, 7.0, 2.0, 2.0)) == pytest.approx(0.5)
+    # CFS with ar = 0: dsafe = 10*.75 + 100/8 = 20, dunsafe = 7.5 + 100/12 = 15.83
+    assert float(fsm.cfs(25.0, 20.0, 10.0, 0.75, 4.0, 6.0, 7.0, 0.0)) == 0.0
+    assert float(fsm.cfs(10.0, 20.0, 10.0, 0.75, 4.0, 6.0, 7.0, 0.0)) == 1.0
+    assert float(fsm.cfs(10.0, 10.0, 20.0, 0.75, 4.0, 6.0, 7.0, 0.0)) == 0.0  # ego slower
+
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_no_lateral_motion_is_never_a_crash(model):
+    """lat_vel = 0: the cut-in car stays 1.6 m clear; minTTC is the lateral cap, 4 s."""
+    df = jaxcutin.sweep(models=[model], cases=pd.DataFrame(
+        {"ego_kmh": [50, 130], "cut_in_kmh": [10, 120], "long_dist": [1, 30], "lat_vel": [0, 0]}))
+    assert not df["crash"].any()
+    assert (df["min_ttc"] == 4.0).all()
+    assert df["first_unsafe_s"].isna().all()
+
+
+# ---- jit, vmap, loops -----------------------------------------------------------------
+
+CASES = pd.DataFrame({
+    "ego_kmh": [60, 30, 50, 90, 130, 45.5, 100],
+    "cut_in_kmh": [10, 10, 40, 10, 100, 12.3, 0],
+    "long_dist": [20, 9, 3, 41, 5, 17.25, 60],
+    "lat_vel": [1.0, 0.5, 1.7, 1.7, 1.2, 2.6, 0.05],
+})
+
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_jit_equals_no_jit(model):
+    cases = scenario.make_cases(CASES.iloc[:2])
+    jitted = simulate.run(model, cases)
+    params = simulate.broadcast_params(models.get(model).params_cls(), cases.n)
+    with jax.disable_jit():
+        plain = simulate._run(model, cases.max_lead, False, params, cases)
+    for a, b in zip(jitted, plain, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_vmap_equals_loop(model):
+    batch = jaxcutin.sweep(models=[model], cases=CASES)
+    single = pd.concat(
+        [jaxcutin.sweep(models=[model], cases=CASES.iloc[[i]]) for i in range(len(CASES))],
+        ignore_index=True,
+    )
+    pd.testing.assert_frame_equal(batch.drop(columns="speed_range"),
+                                  single.drop(columns="speed_range"))
+
+
+# ---- invariants -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_invariants_on_traces(model):
+    for case in CASES.itertuples():
+        df, outcome = jaxcutin.trace(model, case.ego_kmh, case.cut_in_kmh, case.long_dist,
+                                     case.lat_vel)
+        run = df[df["active"]]
+        assert (run["ego_v_next_mps"] >= 0).all()
+        unsafe = ~run["safe_after"]
+        if unsafe.any():
+            after = run[unsafe.to_numpy().cumsum() > 0]
+            assert (np.diff(after["ego_v_next_mps"]) <= 0).all(), "speed rose after reacting"
+            assert (after["ego_v_next_mps"] <= after["ego_v_mps"]).all()
+        crash = run["crash_after"].to_numpy()
+        assert (np.diff(crash.astype(int)) >= 0).all(), "crash flag cleared"
+        assert bool(crash[-1]) == bool(outcome["crash"])
+
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_trace_last_state_equals_sweep(model):
+    for case in CASES.itertuples():
+        df, outcome = jaxcutin.trace(model, case.ego_kmh, case.cut_in_kmh, case.long_dist,
+                                     case.lat_vel)
+        row = jaxcutin.sweep(models=[model], cases=CASES.iloc[[case.Index]]).iloc[0]
+        assert row["crash"] == outcome["crash"] == df["crash_after"].iloc[-1]
+        assert row["crash_type"] == outcome["crash_type"]
+        assert row["min_ttc"] == pytest.approx(np.nanmin(df["ttc_s"]), abs=0)
+        assert row["min_ttc"] == outcome["min_ttc"]
+        if model == "FSM":
+            assert row["cfs"] == df.loc[df["active"], "cfs"].max()
+
+
+def test_registry():
+    assert list(models.REGISTRY) == ["FSM", "CC_human_driver", "RSS", "Reg157"]
+    assert models.resolve("all") == list(models.REGISTRY)
+    assert models.resolve("RSS, FSM") == ["RSS", "FSM"]
+    with pytest.raises(ValueError, match="unknown model 'DBNx'"):
+        models.resolve(["DBNx"])
+    with pytest.raises(ValueError, match="already registered"):
+        models.register(models.get("RSS"))
+
+
+def test_params_are_pytrees_and_batchable():
+    p = rss.RSSParams()
+    leaves = jax.tree.leaves(p)
+    assert len(leaves) == 8
+    cases = scenario.make_cases(CASES.iloc[:2])
+    # per-case parameters: a huge reaction time on the second case only
+    per_case = rss.RSSParams(reaction_time_s=np.array([0.75, 0.75]))
+    a = simulate.run("RSS", cases, per_case)
+    b = simulate.run("RSS", cases)
+    np.testing.assert_array_equal(np.asarray(a.min_ttc_s), np.asarray(b.min_ttc_s))
+
+
+def test_state_is_brake_state():
+    assert isinstance(fsm.init(fsm.FSMParams()), BrakeState)

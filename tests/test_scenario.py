@@ -1,0 +1,68 @@
+"""The scenario's host-side integers, its grids, and input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxcutin import scenario
+
+
+def test_lead_in_length_is_numpy_arange_length():
+    rng = np.random.default_rng(0)
+    values = np.concatenate([np.arange(0.0, 1.8, 0.1), rng.uniform(0, 10, 2000),
+                             np.arange(0, 10.01, 0.15), [0.0, 0.15, 0.3, 0.45]])
+    expected = [len(np.arange(0, -v, -1.5 / 10)) for v in values]
+    np.testing.assert_array_equal(scenario.lead_in_length(values), expected)
+
+
+def test_lateral_steps_are_the_reference_formula():
+    values = np.concatenate([np.arange(0.1, 1.8, 0.1), np.linspace(0.01, 10, 500)])
+    expected = [int(np.abs(10 * np.float64(3.5)) // np.abs(-v) + 1) for v in values]
+    np.testing.assert_array_equal(scenario.lateral_steps(values), expected)
+    assert scenario.lateral_steps(np.array([0.1]))[0] == 350  # 35 // 0.1 is 349 in floats
+    assert scenario.lateral_steps(np.array([0.0]))[0] == 0
+
+
+def test_grids():
+    low, high = scenario.grid_frame("low"), scenario.grid_frame("high")
+    assert len(low) == 15 * 59 * 18 == 15_930
+    assert len(high) == 13 * 60 * 18 == 14_040
+    assert low["lat_vel"].iloc[3] == 0.30000000000000004
+    assert list(low.iloc[18][["ego_kmh", "cut_in_kmh", "long_dist"]]) == [20, 10, 2]
+    assert sorted(set(zip(high.ego_kmh, high.cut_in_kmh, strict=True)))[:3] == [
+        (70, 10), (70, 40), (90, 10)]
+    with pytest.raises(ValueError, match="speed_range"):
+        scenario.grid_frame("medium")
+    with pytest.raises(ValueError, match="'low', 'high', 'all'"):
+        scenario.speed_ranges("fast")
+
+
+GOOD = {"ego_kmh": 60.0, "cut_in_kmh": 10.0, "long_dist": 20.0, "lat_vel": 1.0}
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("ego_kmh", -5.0, r"ego_kmh must be finite and in \[2, 250\] km/h"),
+        ("ego_kmh", float("nan"), "ego_kmh must be finite"),
+        ("cut_in_kmh", -1.0, r"cut_in_kmh must be finite and in \[0, 250\) km/h"),
+        ("cut_in_kmh", 60.0, "cut_in_kmh must be below ego_kmh"),
+        ("long_dist", -0.5, r"long_dist must be finite and in \[0, 1000\] m"),
+        ("long_dist", float("inf"), "long_dist must be finite"),
+        ("lat_vel", -0.1, r"lat_vel must be finite and in \[0, 10\] m/s"),
+        ("lat_vel", "fast", "lat_vel must be a number"),
+    ],
+)
+def test_bad_cases_are_named(field, value, message):
+    df = pd.DataFrame([{**GOOD, field: value}])
+    with pytest.raises(ValueError, match=message):
+        scenario.validate_cases(df)
+
+
+def test_missing_columns_and_empty():
+    with pytest.raises(ValueError, match=r"missing column\(s\) \['lat_vel'\]"):
+        scenario.validate_cases(pd.DataFrame([{k: v for k, v in GOOD.items() if k != "lat_vel"}]))
+    with pytest.raises(ValueError, match="empty"):
+        scenario.validate_cases(pd.DataFrame(columns=list(GOOD)))
