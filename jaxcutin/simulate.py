@@ -34,6 +34,7 @@ from . import models as model_registry
 from .models.base import Obs, py_max, py_min
 from .scenario import HORIZON_SAMPLES, CutInCases
 
+UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
 MAX_TTC_S = 4.0  # TTC cap of the reference's 2-D TTC
 PAST_TTC_S = 10.0  # TTC where the ego is fully past the cut-in car
 LAT_SPEED_FLOOR_MPS = 0.001  # a lateral speed of exactly 0 counts as this
@@ -238,16 +239,23 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
     stop_now = active & chk.stop
     keep_fuzzy = active & ~stop_now  # the reference breaks before taking the step's maxima
 
-    # The next index: the simulated sample, or the ego's plan once the loop has ended.
+    # The next index: the simulated sample, or the ego's plan once the loop has ended
+    # (only a model that stops early ever reads the plan: others keep it constant).
     main = k >= c.lead_len  # index k + 1 is in the main profile
-    plan_sum = jnp.where(main, carry.plan_sum + c.ego_v_mps, carry.plan_sum)
-    plan_x = plan_sum / c.freq_hz
-    if lead is not None:
-        plan_x = jnp.where(
-            k + 1 < c.lead_len,
-            lead.ego_x_next_m,
-            jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_x), plan_x),
-        )
+    ego_x_next = carry.ego_x_m + v_next / c.freq_hz
+    ego_v_next, plan_sum = v_next, carry.plan_sum
+    if model.stops_early:
+        plan_sum = jnp.where(main, carry.plan_sum + c.ego_v_mps, carry.plan_sum)
+        plan_x = plan_sum / c.freq_hz
+        if lead is not None:
+            plan_x = jnp.where(
+                k + 1 < c.lead_len,
+                lead.ego_x_next_m,
+                jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_x), plan_x),
+            )
+        ego_x_next = jnp.where(active, ego_x_next, plan_x)
+        ego_v_next = jnp.where(active, v_next, c.ego_v_mps)
+    fuzzy = model.writes_fuzzy  # only FSM reads the previous speed and keeps PFS/CFS
     lat_next = jnp.where(
         k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
     )
@@ -256,19 +264,21 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
     t_s = k.astype(v.dtype) / c.freq_hz
 
     new = Carry(
-        ego_x_m=jnp.where(active, carry.ego_x_m + v_next / c.freq_hz, plan_x),
-        ego_v_mps=jnp.where(active, v_next, c.ego_v_mps),
-        ego_v_prev_mps=v,
+        ego_x_m=ego_x_next,
+        ego_v_mps=ego_v_next,
+        ego_v_prev_mps=v if fuzzy else carry.ego_v_prev_mps,
         plan_sum=plan_sum,
         cut_sum_x=jnp.where(main, carry.cut_sum_x + c.cut_v_mps, carry.cut_sum_x),
         cut_sum_y=jnp.where(main, carry.cut_sum_y + lat_next, carry.cut_sum_y),
         model_state=state_next,
         was_unsafe=carry.was_unsafe | unsafe_now,
-        stopped=carry.stopped | stop_now,
+        stopped=carry.stopped | stop_now if model.stops_early else carry.stopped,
         crash=carry.crash | hit,
         crash_type=crash_type,
-        cfs_max=jnp.where(keep_fuzzy, py_max(chk.cfs, carry.cfs_max), carry.cfs_max),
-        pfs_max=jnp.where(keep_fuzzy, py_max(chk.pfs, carry.pfs_max), carry.pfs_max),
+        cfs_max=jnp.where(keep_fuzzy, py_max(chk.cfs, carry.cfs_max), carry.cfs_max)
+        if fuzzy else carry.cfs_max,
+        pfs_max=jnp.where(keep_fuzzy, py_max(chk.pfs, carry.pfs_max), carry.pfs_max)
+        if fuzzy else carry.pfs_max,
         min_ttc_s=min_ttc,
         decel_prev_mps2=jnp.where(active, decel, carry.decel_prev_mps2),
         peak_decel_mps2=jnp.where(active, jnp.maximum(carry.peak_decel_mps2, decel),
@@ -323,7 +333,9 @@ def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInC
 
     ks = jnp.arange(n_lead)
     carry, rows_lead = jax.lax.scan(lead_body, init, (ks, lead.cut_x_m, lead.cut_y_m, ego_next))
-    final, rows_main = jax.lax.scan(main_body, carry, jnp.arange(n_lead, n_lead + HORIZON_SAMPLES))
+    final, rows_main = jax.lax.scan(
+        main_body, carry, jnp.arange(n_lead, n_lead + HORIZON_SAMPLES), unroll=UNROLL
+    )
     rows = (
         jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rows_lead, rows_main) if trace else None
     )

@@ -62,6 +62,7 @@ class SafetyModel(NamedTuple):
     check: Callable[[Any, Any, Obs], tuple[Check, Any]]
     react: Callable[[Any, Any, Obs, Check], tuple[Any, Any]]
     writes_fuzzy: bool = False  # whether PFS/CFS are model outputs (FSM)
+    stops_early: bool = False  # whether ``check`` may end a case (CC_human_driver)
 
 
 def py_min(a, b):

@@ -67,4 +67,4 @@ def react(p: CCParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, 
     return jnp.where(running, v_release, v_brake), new
 
 
-MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react)
+MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react, stops_early=True)

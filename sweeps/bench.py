@@ -1,0 +1,130 @@
+"""Benchmark: compile time and steady-state run time of each model on the reference grids.
+
+    python sweeps/bench.py                 # both grids, four baselines, float64, 7 runs
+    python sweeps/bench.py --dtype float32 --runs 5
+    python sweeps/bench.py --cli           # also the whole CLI command: wall time, peak memory
+    python sweeps/bench.py --agreement     # float32 against float64, case by case
+
+Steady state is the median of ``--runs`` executions of the compiled scan (compile
+excluded). Case-steps count the scan's steps: every case runs the batch's full
+horizon (366 steps for the grids) whether or not its reference loop stopped early.
+This is a benchmark, not a test: the machine is shared and noisy, so compare ratios
+within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pandas as pd
+
+import jaxcutin
+from jaxcutin import api, scenario, simulate
+
+BASELINES = ["FSM", "RSS", "CC_human_driver", "Reg157"]
+
+
+def bench_models(models, dtype: str, runs: int, speed_range: str) -> pd.DataFrame:
+    frame = api.case_frame(speed_range)
+    cases = scenario.make_cases(frame, dtype=api.check_dtype(dtype))
+    n = cases.n
+    steps = simulate.HORIZON_SAMPLES + simulate.bucket_lead(cases.max_lead) + 1
+    rows = []
+    for name in models:
+        simulate._COMPILED.clear()
+        t0 = time.perf_counter()
+        execute = simulate.prepare(name, cases)
+        compile_s = time.perf_counter() - t0
+        execute().crash.block_until_ready()  # warm-up
+        times = []
+        for _ in range(runs):
+            t = time.perf_counter()
+            execute().crash.block_until_ready()
+            times.append(time.perf_counter() - t)
+        med = float(np.median(times))
+        rows.append({"model": name, "cases": n, "steps": steps, "compile_s": compile_s,
+                     "run_s_median": med, "run_s_min": min(times),
+                     "cases_per_s": n / med, "case_steps_per_s": n * steps / med})
+    df = pd.DataFrame(rows)
+    total = {"model": "ALL", "cases": int(df["cases"].sum()), "steps": steps,
+             "compile_s": df["compile_s"].sum(), "run_s_median": df["run_s_median"].sum(),
+             "run_s_min": df["run_s_min"].sum()}
+    total["cases_per_s"] = total["cases"] / total["run_s_median"]
+    total["case_steps_per_s"] = total["cases"] * steps / total["run_s_median"]
+    return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
+
+
+def bench_cli(models: str, repeats: int) -> pd.DataFrame:
+    rows = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as out:
+            cmd = [sys.executable, "-m", "jaxcutin", "sweep", "--scenario", "cut_in", "--range",
+                   "all", "--models", models, "--out", out]
+            before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+            t = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True)
+            wall = time.perf_counter() - t
+            peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+            rows.append({"wall_s": wall, "peak_rss_mb": max(peak, before) / 1024})
+    return pd.DataFrame(rows)
+
+
+def agreement(models) -> pd.DataFrame:
+    a = jaxcutin.sweep(models=models, dtype="float64")
+    b = jaxcutin.sweep(models=models, dtype="float32")
+    rows = []
+    for name in models:
+        x, y = a[a["model"] == name], b[b["model"] == name]
+        ttc = np.abs(x["min_ttc"].to_numpy() - y["min_ttc"].to_numpy())
+        rows.append({
+            "model": name, "cases": len(x),
+            "crash_differs": int((x["crash"].to_numpy() != y["crash"].to_numpy()).sum()),
+            "crash_type_differs": int((x["crash_type"].to_numpy()
+                                       != y["crash_type"].to_numpy()).sum()),
+            "min_ttc_max_abs_diff": float(np.nanmax(ttc)),
+            "min_ttc_over_1e-3": int((ttc > 1e-3).sum()),
+            "crash_pct_f64": 100 * x["crash"].mean(), "crash_pct_f32": 100 * y["crash"].mean(),
+        })
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default=",".join(BASELINES))
+    ap.add_argument("--dtype", default="float64")
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--range", dest="speed_range", default="all")
+    ap.add_argument("--cli", action="store_true", help="also time the whole CLI command")
+    ap.add_argument("--cli-repeats", type=int, default=3)
+    ap.add_argument("--agreement", action="store_true", help="float32 against float64")
+    a = ap.parse_args()
+    if a.runs < 1:
+        ap.error("--runs must be >= 1")
+    models = jaxcutin.models.resolve(a.models)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"python {platform.python_version()}, jax {__import__('jax').__version__}, "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    pd.set_option("display.width", 160)
+    df = bench_models(models, a.dtype, a.runs, a.speed_range)
+    print(f"\nper model, range {a.speed_range}, {a.dtype}, median of {a.runs} runs:")
+    print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}" if v < 1e4 else f"{v:,.0f}"))
+    if a.cli:
+        cli = bench_cli(a.models, a.cli_repeats)
+        print(f"\nCLI `jaxcutin sweep --range all --models {a.models}` x{a.cli_repeats}:")
+        print(f"wall median {cli['wall_s'].median():.2f} s (min {cli['wall_s'].min():.2f}), "
+              f"peak RSS {cli['peak_rss_mb'].max():.0f} MB")
+    if a.agreement:
+        print("\nfloat32 against float64, both grids:")
+        print(agreement(models).to_string(index=False))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""The command line as a user runs it: outputs, errors before compiling, atomic files."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from jaxcutin import cli, io
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jaxcutin", *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+@pytest.fixture()
+def cases_file(tmp_path):
+    path = tmp_path / "cases.csv"
+    pd.DataFrame({
+        "ego_kmh": [60, 90, 47.5], "cut_in_kmh": [10, 10, 20.2],
+        "long_dist": [20, 41, 12.5], "lat_vel": [1.0, 1.7, 2.4],
+    }).to_csv(path, index=False)
+    return path
+
+
+def test_sweep_cases_file(tmp_path, cases_file):
+    out = tmp_path / "out"
+    r = run_cli("sweep", "--cases", str(cases_file), "--models", "FSM,Reg157", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    df = pd.read_csv(out / "cases_results.csv")
+    assert len(df) == 6
+    assert list(df.columns[:6]) == ["model", "speed_range", "ego_kmh", "cut_in_kmh",
+                                    "long_dist", "lat_vel"]
+    assert {"peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s"} <= set(df.columns)
+    assert "Crash % by model" in r.stdout and "compile" in r.stdout
+    assert not [p for p in out.iterdir() if p.name.startswith(".")], "temporary file left"
+
+
+def test_sweep_grid_writes_reference_layout(tmp_path):
+    out = tmp_path / "grid"
+    r = run_cli("sweep", "--scenario", "cut_in", "--range", "low", "--models", "CC_human_driver",
+                "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    files = sorted((out / "cut_in_low_speed").glob("*.csv"))
+    assert len(files) == 15
+    summ = pd.read_csv(out / "summary.csv")
+    assert list(summ.columns) == ["model", "speed_range", "ego_kmh", "cut_in_kmh", "cases",
+                                  "crashes", "crash_pct", "avg_min_ttc"]
+    assert summ["cases"].sum() == 15_930
+    assert "23.4" in r.stdout  # CC_human_driver's low-speed crash % in the paper
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["sweep", "--models", "FSM,Foo"], "unknown model 'Foo'"),
+        (["sweep", "--scenario", "merge"], "scenario must be one of"),
+        (["sweep", "--range", "medium"], "speed_range must be one of 'low', 'high', 'all'"),
+        (["sweep", "--dtype", "float16"], "dtype must be one of"),
+        (["one-case", "--model", "RSS", "--ego-speed", "-3", "--cut-in-speed", "1",
+          "--lateral-speed", "1", "--front-distance", "3"], "--ego-speed (ego_kmh) must be"),
+        (["one-case", "--model", "RSS", "--ego-speed", "50", "--cut-in-speed", "60",
+          "--lateral-speed", "1", "--front-distance", "3"], "must be below --ego-speed"),
+        (["one-case", "--model", "RSS", "--ego-speed", "50", "--cut-in-speed", "10",
+          "--lateral-speed", "nan", "--front-distance", "3"], "--lateral-speed (lat_vel)"),
+    ],
+)
+def test_bad_arguments_fail_before_compiling(tmp_path, capsys, args, message):
+    if args[0] == "sweep":
+        args = [*args, "--out", str(tmp_path / "o")]
+    code = cli.main(args)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err
+    assert "compiled" not in err
+
+
+def test_bad_cases_file(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("ego_kmh,cut_in_kmh,long_dist,lat_vel\n60,10,-4,1\n")
+    assert cli.main(["sweep", "--cases", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "long_dist must be finite and in [0, 1000] m; row 0" in capsys.readouterr().err
+    assert cli.main(["sweep", "--cases", str(tmp_path / "nope.csv"), "--out", str(tmp_path)]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_unwritable_out_nonroot(tmp_path, capsys):  # pragma: no cover - CI runs as root
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    assert cli.main(["sweep", "--out", str(ro / "x")]) == 2
+
+
+def test_unwritable_out(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["sweep", "--out", str(blocker)]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err
+    assert cli.main(["sweep", "--out", str(blocker / "sub")]) == 2
+    assert "cannot be written" in capsys.readouterr().err
+
+
+def test_one_case_trace(tmp_path):
+    out = tmp_path / "trace.csv"
+    r = run_cli("one-case", "--model", "FSM", "--ego-speed", "90", "--cut-in-speed", "10",
+                "--lateral-speed", "1.7", "--front-distance", "41", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "crash:" in r.stdout and "minTTC" in r.stdout
+    df = pd.read_csv(out)
+    for col in ("time_s", "ego_x_m", "cut_x_m", "cut_y_m", "ego_v_mps", "decel_mps2",
+                "jerk_mps3", "gap_long_m", "gap_lat_m", "ttc_s", "safe"):
+        assert col in df.columns
+    assert len(df) == 350 + 12 + 1  # samples of a lat_vel = 1.7 case
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    class Boom(pd.DataFrame):
+        def to_csv(self, *a, **k):
+            raise KeyboardInterrupt
+
+    target = tmp_path / "x.csv"
+    target.write_text("old\n")
+    with pytest.raises(KeyboardInterrupt):
+        io.write_csv_atomic(Boom({"a": [1]}), target)
+    assert target.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["x.csv"]
