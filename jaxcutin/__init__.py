@@ -10,7 +10,7 @@ configure_xla_flags()
 configure_jax()
 
 from . import models, scenario, simulate  # noqa: E402
-from .api import crash_table, summary, sweep, trace  # noqa: E402
+from .api import crash_table, summary, sweep, trace, traces  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["crash_table", "models", "scenario", "simulate", "summary", "sweep", "trace"]
+__all__ = ["crash_table", "models", "scenario", "simulate", "summary", "sweep", "trace", "traces"]

@@ -7,7 +7,6 @@ arrays back into a :class:`pandas.DataFrame`.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
 
@@ -57,6 +56,7 @@ def case_frame(speed_range: str = "all", cases: pd.DataFrame | None = None) -> p
         frame = sc.validate_cases(cases).reset_index(drop=True)
         frame.insert(0, "speed_range", "custom")
         return frame
+    sc.speed_ranges(speed_range)
     return pd.concat([sc.grid_frame(r) for r in sc.speed_ranges(speed_range)], ignore_index=True)
 
 
@@ -127,6 +127,35 @@ def sweep(
     return result
 
 
+def traces(model: str, cases: pd.DataFrame, params=None,
+           dtype: str = "float64") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Per-step traces of chosen cases (one batched scan) and their outcomes.
+
+    Returns ``(steps, outcomes)``: ``steps`` has one row per case and sample, with a
+    ``case`` column (the row of ``cases``); ``outcomes`` is what :func:`sweep` gives
+    for the same cases. Memory grows with cases x steps, so keep ``cases`` small.
+    """
+    model_registry.get(model)
+    np_dtype = check_dtype(dtype)
+    frame = sc.validate_cases(cases).reset_index(drop=True)
+    leaves = sc.make_cases(frame, dtype=np_dtype)
+    out, rows = simulate.run(model, leaves, params, trace=True)
+    rows = {k: np.asarray(v) for k, v in rows._asdict().items()}
+    n, n_steps = rows["valid"].shape
+    steps = np.tile(np.arange(n_steps), n)
+    df = pd.DataFrame({
+        "case": np.repeat(np.arange(n), n_steps), "step": steps,
+        "time_s": steps / sc.FREQ_HZ, **{k: v.reshape(-1) for k, v in rows.items()},
+    })
+    df = df[df.pop("valid")].reset_index(drop=True)
+    decel = df["decel_mps2"].where(df["active"], 0.0)
+    jerk = decel.groupby(df["case"]).diff().fillna(decel) * sc.FREQ_HZ
+    df["jerk_mps3"] = jerk.where(df["active"])
+    df["decel_mps2"] = df["decel_mps2"].where(df["active"])
+    return df, _outcome_frame(model, frame.assign(speed_range="custom")[
+        ["speed_range", *sc.CASE_COLUMNS]], out)
+
+
 def trace(
     model: str,
     ego_kmh: float,
@@ -137,28 +166,10 @@ def trace(
     dtype: str = "float64",
 ) -> tuple[pd.DataFrame, dict]:
     """Per-step trace of one case and its outcome (the same numbers a sweep gives)."""
-    model_registry.get(model)
-    np_dtype = check_dtype(dtype)
-    frame = sc.validate_cases(
-        pd.DataFrame(
-            {"ego_kmh": [ego_kmh], "cut_in_kmh": [cut_in_kmh], "long_dist": [long_dist],
-             "lat_vel": [lat_vel]}
-        )
-    )
-    leaves = sc.make_cases(frame, dtype=np_dtype)
-    out, rows = simulate.run(model, leaves, params, trace=True)
-    rows = {k: np.asarray(v)[0] for k, v in rows._asdict().items()}
-    valid = rows.pop("valid")
-    freq = sc.FREQ_HZ
-    steps = np.arange(valid.shape[0])
-    df = pd.DataFrame({"step": steps, "time_s": steps / freq, **rows})[valid]
-    df = df.reset_index(drop=True)
-    df["jerk_mps3"] = np.where(
-        df["active"], np.diff(df["decel_mps2"].where(df["active"], 0.0), prepend=0.0) * freq, 0.0
-    )
-    df.loc[~df["active"], ["decel_mps2", "jerk_mps3"]] = np.nan
-    outcome = _outcome_frame(model, frame.assign(speed_range="custom"), out).iloc[0].to_dict()
-    return df, outcome
+    case = pd.DataFrame({"ego_kmh": [ego_kmh], "cut_in_kmh": [cut_in_kmh],
+                         "long_dist": [long_dist], "lat_vel": [lat_vel]})
+    df, outcomes = traces(model, case, params, dtype)
+    return df.drop(columns="case"), outcomes.iloc[0].to_dict()
 
 
 def crash_table(results: pd.DataFrame) -> pd.DataFrame:
@@ -176,7 +187,3 @@ def summary(results: pd.DataFrame) -> pd.DataFrame:
     safe = results[~results["crash"]].groupby(keys, sort=False)["min_ttc"].mean()
     out = out.merge(safe.rename("avg_min_ttc").reset_index(), on=keys, how="left")
     return out
-
-
-def _stderr(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)

@@ -197,3 +197,14 @@ def test_params_are_pytrees_and_batchable():
 
 def test_state_is_brake_state():
     assert isinstance(fsm.init(fsm.FSMParams()), BrakeState)
+
+
+def test_traces_of_chosen_cases_match_single_traces():
+    steps, outcomes = jaxcutin.traces("FSM", CASES.iloc[:3])
+    assert sorted(steps["case"].unique()) == [0, 1, 2]
+    for i in range(3):
+        one, outcome = jaxcutin.trace("FSM", *CASES.iloc[i][["ego_kmh", "cut_in_kmh",
+                                                              "long_dist", "lat_vel"]])
+        part = steps[steps["case"] == i].drop(columns="case").reset_index(drop=True)
+        pd.testing.assert_frame_equal(part, one)
+        assert outcomes.iloc[i]["min_ttc"] == outcome["min_ttc"]

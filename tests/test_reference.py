@@ -8,7 +8,7 @@ import pytest
 
 import jaxcutin
 
-from conftest import BASELINES, KEYS
+from conftest import BASELINES, DATA, KEYS
 
 TOL = 1e-9
 
@@ -85,3 +85,19 @@ def test_jrc_layout_files_read_like_the_reference(grid_results, tmp_path):
     assert rss[4].startswith("1,0.30000000000000004,")
     back = pd.read_csv(f)
     assert len(back) == 1080 and back["Crash"].dtype == bool
+
+
+@pytest.mark.parametrize("model", BASELINES)
+def test_off_grid_cases_equal_reference(model):
+    """Cases JRC-FSM ran off its grids: odd speeds and gaps, lat_vel 0 to 10 m/s."""
+    ref = pd.read_csv(DATA / "cut_in_offgrid_jrc.csv.gz")
+    ref = ref[ref["model"] == model].reset_index(drop=True)
+    assert len(ref) == 600
+    ours = jaxcutin.sweep(models=[model], cases=ref[["ego_kmh", "cut_in_kmh", "long_dist",
+                                                      "lat_vel"]])
+    assert (ours["crash"].to_numpy() == ref["crash"].to_numpy()).all()
+    assert (ours["crash_type"].to_numpy() == ref["crash_type"].to_numpy()).all()
+    fields = ["min_ttc"] + (["pfs", "cfs"] if model == "FSM" else [])
+    for f in fields:
+        a, b = ref[f].to_numpy(), ours[f].to_numpy()
+        assert ((np.abs(a - b) <= TOL) | (np.isnan(a) & np.isnan(b))).all(), f
