@@ -13,11 +13,12 @@ from collections.abc import Callable, Iterable, Mapping
 import numpy as np
 import pandas as pd
 
+from . import lane, simulate
 from . import models as model_registry
 from . import scenario as sc
-from . import simulate
 
-SCENARIOS = ("cut_in",)
+SCENARIOS = ("cut_in", *lane.SCENARIOS)
+BASELINES = ("FSM", "RSS", "CC_human_driver", "Reg157")
 DTYPES = {"float64": np.float64, "float32": np.float32}
 
 RESULT_COLUMNS = [
@@ -25,11 +26,27 @@ RESULT_COLUMNS = [
     "crash", "crash_type", "min_ttc", "pfs", "cfs",
     "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
 ]
+LANE_RESULT_COLUMNS = {
+    "cut_out": ["model", "velocity", "front_distance", "lateral_velocities", "crash",
+                "crash_front", "initial_distance", "pfs", "cfs"],
+    "car_following": ["model", "max_deceleration", "velocity", "crash", "initial_distance",
+                      "speed_difference", "cfs", "pfs"],
+}
 
 
 def check_scenario(scenario: str) -> None:
     if scenario not in SCENARIOS:
         raise ValueError(f"scenario must be one of {list(SCENARIOS)}; got {scenario!r}")
+
+
+def scenario_models(scenario: str, models) -> list[str]:
+    """Model names for a scenario; ``None`` gives its defaults, ``'all'`` every model it has."""
+    check_scenario(scenario)
+    if scenario == "cut_in":
+        return model_registry.resolve(list(BASELINES) if models is None else models)
+    if models is None or models == "all" or models == ["all"]:
+        return [n for n, m in model_registry.REGISTRY.items() if m.lane_check is not None]
+    return lane.models_for(model_registry.resolve(models))
 
 
 def check_dtype(dtype) -> type:
@@ -79,7 +96,7 @@ def _outcome_frame(model: str, frame: pd.DataFrame, out: simulate.Outcome) -> pd
 def sweep(
     scenario: str = "cut_in",
     speed_range: str = "all",
-    models: Iterable[str] | str = ("FSM", "RSS", "CC_human_driver", "Reg157"),
+    models: Iterable[str] | str | None = None,
     cases: pd.DataFrame | None = None,
     params: Mapping | None = None,
     dtype: str = "float64",
@@ -89,29 +106,42 @@ def sweep(
 
     Parameters
     ----------
-    scenario: ``"cut_in"``.
-    speed_range: ``"low"``, ``"high"`` or ``"all"`` (both reference grids, 29,970 cases).
-    models: names from :data:`jaxcutin.models.REGISTRY`, a comma-separated string, or ``"all"``.
-    cases: instead of a grid, a frame with columns ``ego_kmh, cut_in_kmh, long_dist, lat_vel``
-        (any values in :data:`jaxcutin.scenario.RANGES`); ``speed_range`` is then "custom".
+    scenario: ``"cut_in"``, ``"cut_out"`` or ``"car_following"``.
+    speed_range: cut-in only: ``"low"``, ``"high"`` or ``"all"`` (both grids, 29,970 cases).
+    models: names from :data:`jaxcutin.models.REGISTRY`, a comma-separated string, or
+        ``"all"``; default: the four baselines for cut-in, FSM, CC_human_driver and RSS
+        for the lane scenarios (the models JRC-FSM compares there).
+    cases: instead of a grid, a frame of cases: for cut-in columns ``ego_kmh, cut_in_kmh,
+        long_dist, lat_vel`` (any values in :data:`jaxcutin.scenario.RANGES`;
+        ``speed_range`` is then "custom"); for the lane scenarios the columns of
+        :data:`jaxcutin.lane.CASE_COLUMNS` in :data:`jaxcutin.lane.RANGES`.
     params: ``{model name: its params dataclass}`` to replace the literature defaults.
     dtype: ``"float64"`` (default, equal to the reference) or ``"float32"``.
     progress: called with one line per model (for example ``print``).
 
-    Returns a frame with :data:`RESULT_COLUMNS`; ``df.attrs["timing"]`` holds each
+    Returns a frame with :data:`RESULT_COLUMNS` (cut-in) or
+    :data:`LANE_RESULT_COLUMNS` (lane scenarios); ``df.attrs["timing"]`` holds each
     model's compile and run seconds.
     """
-    check_scenario(scenario)
-    names = model_registry.resolve(models)
+    names = scenario_models(scenario, models)
     np_dtype = check_dtype(dtype)
-    frame = case_frame(speed_range, cases)
     all_params = _check_params(names, params)
-    leaves = sc.make_cases(frame, dtype=np_dtype)
+    if scenario == "cut_in":
+        frame = case_frame(speed_range, cases)
+        leaves = sc.make_cases(frame, dtype=np_dtype)
+    else:
+        frame = (lane.grid_frame(scenario) if cases is None
+                 else lane.validate_cases(scenario, cases).reset_index(drop=True))
 
     parts, timing = [], {}
     for name in names:
         t0 = time.perf_counter()
-        execute = simulate.prepare(name, leaves, all_params[name])
+        if scenario == "cut_in":
+            execute = simulate.prepare(name, leaves, all_params[name])
+        else:
+            gaps = lane.initial_gaps(name, all_params[name], frame["velocity"].to_numpy() / 3.6)
+            execute = lane.prepare(scenario, name, lane.make_cases(scenario, frame, gaps,
+                                                                   np_dtype), all_params[name])
         t1 = time.perf_counter()
         out = execute()
         out.crash.block_until_ready()
@@ -121,10 +151,29 @@ def sweep(
             progress(
                 f"{name}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases in {t2 - t1:.2f} s"
             )
-        parts.append(_outcome_frame(name, frame, out))
+        if scenario == "cut_in":
+            parts.append(_outcome_frame(name, frame, out))
+        else:
+            parts.append(_lane_frame(scenario, name, frame, gaps, out))
     result = pd.concat(parts, ignore_index=True)
     result.attrs["timing"] = timing
+    result.attrs["scenario"] = scenario
     return result
+
+
+def _lane_frame(scenario: str, model: str, frame: pd.DataFrame, gaps: np.ndarray,
+                out: lane.LaneOutcome) -> pd.DataFrame:
+    res = frame.copy()
+    res.insert(0, "model", model)
+    res["crash"] = np.asarray(out.crash)
+    res["crash_front"] = np.asarray(out.crash_front)
+    res["initial_distance"] = gaps
+    res["speed_difference"] = np.asarray(out.speed_difference, dtype=np.float64)
+    fuzzy = model_registry.get(model).writes_fuzzy
+    nan = np.full(len(frame), np.nan)
+    res["pfs"] = np.asarray(out.pfs, dtype=np.float64) if fuzzy else nan
+    res["cfs"] = np.asarray(out.cfs, dtype=np.float64) if fuzzy else nan
+    return res[LANE_RESULT_COLUMNS[scenario]]
 
 
 def traces(model: str, cases: pd.DataFrame, params=None,
@@ -179,7 +228,19 @@ def crash_table(results: pd.DataFrame) -> pd.DataFrame:
 
 
 def summary(results: pd.DataFrame) -> pd.DataFrame:
-    """Per (model, range, ego, cut-in): cases, crashes, crash %, mean minTTC of non-crashes."""
+    """Per (model, range, ego, cut-in): cases, crashes, crash %, mean minTTC of non-crashes.
+
+    For the lane scenarios: per (model, velocity): cases, crashes, crash % (and the car
+    ahead's own crashes in cut-out).
+    """
+    if "speed_range" not in results.columns:
+        keys = ["model", "velocity"]
+        agg = {"cases": ("crash", "size"), "crashes": ("crash", "sum")}
+        if "crash_front" in results.columns:
+            agg["front_crashes"] = ("crash_front", "sum")
+        out = results.groupby(keys, sort=False).agg(**agg).reset_index()
+        out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
+        return out
     keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
     g = results.groupby(keys, sort=False)
     out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()

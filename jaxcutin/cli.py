@@ -13,7 +13,7 @@ import time
 import pandas as pd
 
 from . import api as sw
-from . import io
+from . import io, lane
 from . import models as model_registry
 from . import scenario as sc
 
@@ -34,14 +34,20 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sweep", help="run the reference grids (or a file of cases) for models")
-    s.add_argument("--scenario", default="cut_in", help="scenario family (cut_in)")
+    s.add_argument("--scenario", default="cut_in",
+                   help="cut_in (default), cut_out or car_following")
     s.add_argument("--range", dest="speed_range", default="all",
-                   help="grid: low (15,930 cases), high (14,040) or all")
-    s.add_argument("--models", default="FSM,RSS,CC_human_driver,Reg157",
+                   help="cut_in grid: low (15,930 cases), high (14,040) or all")
+    s.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' "
-                        f"({', '.join(model_registry.REGISTRY)})")
-    s.add_argument("--cases", help="CSV of cases (ego_kmh,cut_in_kmh,long_dist,lat_vel) "
-                                   "instead of a grid; writes OUT/cases_results.csv")
+                        f"({', '.join(model_registry.REGISTRY)}); default: "
+                        "FSM,RSS,CC_human_driver,Reg157 for cut_in, FSM,CC_human_driver,RSS "
+                        "for cut_out and car_following")
+    s.add_argument("--cases", help="CSV of cases instead of a grid; writes "
+                                   "OUT/cases_results.csv. Columns: cut_in: ego_kmh, cut_in_kmh,"
+                                   " long_dist, lat_vel; cut_out: velocity, front_distance, "
+                                   "lateral_velocities; car_following: max_deceleration, "
+                                   "velocity")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
 
@@ -68,6 +74,14 @@ def _read_cases(path: str) -> pd.DataFrame:
 
 
 def _print_table(results: pd.DataFrame) -> None:
+    if "speed_range" not in results.columns:
+        g = results.groupby("model", sort=False)
+        table = pd.DataFrame({"cases": g.size(), "crash %": g["crash"].mean() * 100})
+        if "crash_front" in results.columns:
+            table["front crash %"] = g["crash_front"].mean() * 100
+        print(f"Crash % by model ({results.attrs.get('scenario', '')}):")
+        print(table.round(2).to_string())
+        return
     table = sw.crash_table(results).round(2)
     table.columns.name = None
     print("Crash % by model and speed range:")
@@ -79,16 +93,21 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     try:
         sw.check_scenario(a.scenario)
         ranges = sc.speed_ranges(a.speed_range)
-        names = model_registry.resolve(a.models)
+        if a.scenario != "cut_in" and a.speed_range != "all":
+            raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
+        names = sw.scenario_models(a.scenario, None if a.models is None else a.models)
         sw.check_dtype(a.dtype)
         cases = None
         if a.cases:
-            cases = sc.validate_cases(_read_cases(a.cases))
+            raw = _read_cases(a.cases)
+            cases = (sc.validate_cases(raw) if a.scenario == "cut_in"
+                     else lane.validate_cases(a.scenario, raw))
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
 
-    what = f"{len(cases):,} cases from {a.cases}" if cases is not None else "+".join(ranges)
+    what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
+            else "+".join(ranges) if a.scenario == "cut_in" else "the reference grid")
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
     results = sw.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
@@ -99,10 +118,10 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         path = io.write_csv_atomic(results, out / "cases_results.csv")
         _err(f"wrote {path}")
     else:
-        n = io.write_jrc_layout(results, out)
-        io.write_csv_atomic(sw.summary(results), out / "summary.csv")
-        io.write_csv_atomic(results, out / "results.csv")
-        _err(f"wrote {n} JRC-layout files, summary.csv and results.csv under {out}")
+        n = io.write_jrc_layout(results, out, a.scenario)
+        io.write_summary(sw.summary(results), out, a.scenario)
+        io.write_csv_atomic(results, out / f"{a.scenario}_results.csv")
+        _err(f"wrote {n} JRC-layout files, summary.csv and {a.scenario}_results.csv under {out}")
     _print_table(results)
     compile_s = sum(t["compile_s"] for t in timing.values())
     run_s = sum(t["run_s"] for t in timing.values())

@@ -73,10 +73,53 @@ def jrc_frames(results: pd.DataFrame):
         yield Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv", frame
 
 
-def write_jrc_layout(results: pd.DataFrame, out: Path) -> int:
-    """Write every grid file of ``results`` under ``out``; return how many."""
+LANE_JRC_COLUMNS = {
+    "cut_out": ["velocity", "front_distance", "lateral_velocities", "Crash", "Crash_front",
+                "initial_distance", "PFS", "CFS"],
+    "car_following": ["max_deceleration", "velocity", "Crash", "initial_distance",
+                      "speed_difference", "CFS", "PFS"],
+}
+
+
+def lane_frames(results: pd.DataFrame, scenario: str):
+    """``(relative path, frame)`` per model: ``{scenario}/{model}_{scenario}.csv``.
+
+    Columns as JRC-FSM writes them (``PFS``/``CFS`` for FSM only).
+    """
+    names = {"crash": "Crash", "crash_front": "Crash_front", "pfs": "PFS", "cfs": "CFS"}
+    for model, g in results.groupby("model", sort=False):
+        cols = [c for c in LANE_JRC_COLUMNS[scenario] if model == "FSM" or c not in ("PFS", "CFS")]
+        frame = g.rename(columns=names)[cols]
+        yield Path(scenario) / f"{model}_{scenario}.csv", frame
+
+
+def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in") -> int:
+    """Write every reference-layout file of ``results`` under ``out``; return how many."""
+    frames = jrc_frames(results) if scenario == "cut_in" else lane_frames(results, scenario)
     n = 0
-    for rel, frame in jrc_frames(results):
+    for rel, frame in frames:
         write_csv_atomic(frame, out / rel)
         n += 1
     return n
+
+
+def write_summary(summary: pd.DataFrame, out: Path, scenario: str) -> Path:
+    """Write ``out/summary.csv``, keeping the rows of other scenarios already there.
+
+    The first column is ``scenario``; each scenario keeps its own columns (cut-in:
+    ``speed_range, ego_kmh, cut_in_kmh, ... avg_min_ttc``; lane scenarios:
+    ``velocity, ..., crash_pct``), empty in the other scenarios' rows.
+    """
+    path = out / "summary.csv"
+    new = summary.drop(columns="scenario", errors="ignore")
+    new.insert(0, "scenario", scenario)
+    if path.exists():
+        try:
+            old = pd.read_csv(path)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError):
+            old = None
+        if old is not None and "scenario" in old.columns:
+            kept = old[old["scenario"] != scenario].dropna(axis=1, how="all")
+            if len(kept):
+                new = pd.concat([kept, new], ignore_index=True)
+    return write_csv_atomic(new, path)

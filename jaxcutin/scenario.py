@@ -127,47 +127,50 @@ def speed_ranges(name: str) -> tuple[str, ...]:
     raise ValueError(f"speed_range must be one of 'low', 'high', 'all'; got {name!r}")
 
 
-def _describe(name: str) -> str:
-    lo, hi, lo_in, hi_in = RANGES[name]
-    return f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'} {UNITS[name]}"
-
-
-def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
-    """Check user-given cases; return them as a float frame or raise ``ValueError``.
-
-    Each column must exist, be numeric and finite, and lie in its range
-    (:data:`RANGES`); the cut-in speed must be below the ego speed, since the
-    scenario is a slower car cutting in.
-    """
+def check_columns(df: pd.DataFrame, ranges: Mapping, units: Mapping) -> pd.DataFrame:
+    """Each column of ``ranges`` present, numeric, finite and in range; a float frame."""
     if not isinstance(df, pd.DataFrame):
         raise TypeError(f"cases must be a pandas DataFrame, got {type(df).__name__}")
-    missing = [c for c in CASE_COLUMNS if c not in df.columns]
+    names = list(ranges)
+    missing = [c for c in names if c not in df.columns]
     if missing:
         raise ValueError(
-            f"cases is missing column(s) {missing}; it needs {list(CASE_COLUMNS)} "
-            "(ego_kmh, cut_in_kmh in km/h; long_dist in m; lat_vel in m/s)"
+            f"cases is missing column(s) {missing}; it needs {names} "
+            f"({', '.join(f'{n} in {units[n]}' for n in names)})"
         )
     if len(df) == 0:
         raise ValueError("cases is empty: give at least one row")
     out = pd.DataFrame(index=df.index)
-    for name in CASE_COLUMNS:
+    for name in names:
         col = pd.to_numeric(df[name], errors="coerce")
         bad = col.isna() & df[name].notna()
         if bad.any():
             row = int(np.flatnonzero(bad.to_numpy())[0])
             raise ValueError(f"{name} must be a number; row {row} has {df[name].iloc[row]!r}")
         values = col.to_numpy(dtype=np.float64)
-        lo, hi, lo_in, hi_in = RANGES[name]
+        lo, hi, lo_in, hi_in = ranges[name]
         ok = np.isfinite(values)
         ok &= values >= lo if lo_in else values > lo
         ok &= values <= hi if hi_in else values < hi
         if not ok.all():
             row = int(np.flatnonzero(~ok)[0])
+            interval = f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
             raise ValueError(
-                f"{name} must be finite and in {_describe(name)}; "
+                f"{name} must be finite and in {interval} {units[name]}; "
                 f"row {row} has {float(values[row])!r}"
             )
         out[name] = values
+    return out
+
+
+def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
+    """Check user-given cut-in cases; return them as a float frame or raise ``ValueError``.
+
+    Each column must exist, be numeric and finite, and lie in its range
+    (:data:`RANGES`); the cut-in speed must be below the ego speed, since the
+    scenario is a slower car cutting in.
+    """
+    out = check_columns(df, RANGES, UNITS)
     slower = out["cut_in_kmh"].to_numpy() < out["ego_kmh"].to_numpy()
     if not slower.all():
         row = int(np.flatnonzero(~slower)[0])

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import models as model_registry
+from .models import base as model_base
 from .models.base import Obs, py_max, py_min
 from .scenario import HORIZON_SAMPLES, CutInCases
 
@@ -198,6 +199,24 @@ def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
     return jnp.maximum(ttc_lon, ttc_lat)
 
 
+def control(model, check, params, o: Obs, model_state, was_unsafe, v_plan_next, follow_accel,
+            one):
+    """JRC-FSM's ``control`` for one step: ``(check result, next speed, next model state)``.
+
+    Safe and never unsafe before: follow the plan within +-``follow_accel / freq``;
+    safe after an earlier unsafe step: hold the speed; unsafe: the model reacts
+    (only then does its reaction state advance).
+    """
+    chk, state_checked = _barrier(check(params, model_state, o), one)
+    v_react, state_reacted = model.react(params, state_checked, o, chk)
+    v = o.ego_v_mps
+    step_a = follow_accel / o.freq_hz
+    v_follow = py_max(py_min(v_plan_next, v + step_a), v - step_a)
+    v_next = jnp.where(chk.safe, jnp.where(was_unsafe, v, v_follow), v_react)
+    state = jax.tree.map(lambda a, b: jnp.where(chk.safe, a, b), state_checked, state_reacted)
+    return chk, v_next, state
+
+
 def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k):
     """Loop index ``k`` of one case: the TTC sample at ``k`` and the control step ``k -> k+1``."""
     n_samples = HORIZON_SAMPLES + c.lead_len + 1
@@ -212,25 +231,18 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
         ego_x_m=carry.ego_x_m, ego_y_m=ego_y, ego_v_mps=carry.ego_v_mps,
         ego_v_prev_mps=carry.ego_v_prev_mps, cut_x_m=cut_x, cut_y_m=cut_y,
         cut_vx_mps=c.cut_v_mps, cut_vy_mps=cut_vy, length_m=c.length_m, width_m=c.width_m,
-        freq_hz=c.freq_hz,
+        freq_hz=c.freq_hz, cut_length_m=c.length_m, cut_width_m=c.width_m,
     )
-    chk, state_checked = _barrier(model.check(params, carry.model_state, o), c.one)
-    v_react, state_reacted = model.react(params, state_checked, o, chk)
     v = carry.ego_v_mps
-    step_a = c.follow_accel_mps2 / c.freq_hz
-    v_follow = py_max(py_min(c.ego_v_mps, v + step_a), v - step_a)
-    v_safe = jnp.where(carry.was_unsafe, v, v_follow)
-    v_next = jnp.where(chk.safe, v_safe, v_react)
+    chk, v_next, state_next = control(
+        model, model.check, params, o, carry.model_state, carry.was_unsafe, c.ego_v_mps,
+        c.follow_accel_mps2, c.one,
+    )
     state_next = jax.tree.map(
-        lambda a, b, old: jnp.where(active, jnp.where(chk.safe, a, b), old),
-        state_checked, state_reacted, carry.model_state,
+        lambda a, old: jnp.where(active, a, old), state_next, carry.model_state
     )
-
     v_next, state_next = _barrier((v_next, state_next), c.one)
-
-    overlap = (jnp.abs(ego_y - cut_y) - c.width_m / 2 - c.width_m / 2 < 0) & (
-        jnp.abs(carry.ego_x_m - cut_x) - c.length_m / 2 - c.length_m / 2 < 0
-    )
+    overlap = model_base.overlap(o)
     hit = active & overlap
     crash_type = jnp.where(
         hit & ~carry.crash, jnp.where(carry.ego_x_m > cut_x, 1, 2), carry.crash_type
@@ -384,29 +396,39 @@ def _pad(tree, n_pad: int):
     return jax.tree.map(pad, tree)
 
 
-def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False):
-    """Compile (or reuse) the scan for ``cases``; return a function that runs it.
+def cached_compile(run_fn, static: tuple, model_name: str, cases, params=None):
+    """Compile ``run_fn(*static, params, cases)`` once per shape and return a runner.
 
-    The function returns what :func:`run` returns. Compiled programs are cached by
-    model, lead-in bucket, batch bucket, dtype and parameter structure.
+    Parameters are broadcast to per-case arrays, small batches are padded to a bucket
+    (:func:`bucket_cases`), and the compiled program is cached by the static
+    arguments, batch bucket, dtype and parameter structure. The runner returns the
+    outputs for the real cases only.
     """
     model = model_registry.get(model_name)
     params = model.params_cls() if params is None else params
     n = cases.n
-    dtype = np.asarray(cases.ego_v_mps).dtype
+    dtype = np.asarray(cases.freq_hz).dtype
     n_pad = bucket_cases(n)
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
-    static = (model_name, bucket_lead(cases.max_lead), bool(trace))
-    key = (*static, n_pad, dtype.name, jax.tree.structure(p))
+    key = (run_fn, *static, n_pad, dtype.name, jax.tree.structure(p))
     fn = _COMPILED.get(key)
     if fn is None:
-        fn = _COMPILED[key] = _run.lower(*static, p, c).compile()
+        fn = _COMPILED[key] = run_fn.lower(*static, p, c).compile()
 
     def execute():
         return jax.tree.map(lambda x: x[:n], fn(p, c))
 
     return execute
+
+
+def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False):
+    """Compile (or reuse) the cut-in scan for ``cases``; return a function that runs it.
+
+    The function returns what :func:`run` returns.
+    """
+    static = (model_name, bucket_lead(cases.max_lead), bool(trace))
+    return cached_compile(_run, static, model_name, cases, params)
 
 
 def run(model_name: str, cases: CutInCases, params=None, trace: bool = False):

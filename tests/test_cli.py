@@ -48,8 +48,8 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     files = sorted((out / "cut_in_low_speed").glob("*.csv"))
     assert len(files) == 15
     summ = pd.read_csv(out / "summary.csv")
-    assert list(summ.columns) == ["model", "speed_range", "ego_kmh", "cut_in_kmh", "cases",
-                                  "crashes", "crash_pct", "avg_min_ttc"]
+    assert list(summ.columns) == ["scenario", "model", "speed_range", "ego_kmh", "cut_in_kmh",
+                                  "cases", "crashes", "crash_pct", "avg_min_ttc"]
     assert summ["cases"].sum() == 15_930
     assert "23.4" in r.stdout  # CC_human_driver's low-speed crash % in the paper
 

@@ -23,7 +23,8 @@ def obs(gap_m=10.0, dy_m=3.0, v=20.0, vc=10.0, vy=-1.0, v_prev=None):
         ego_x_m=f(0.0), ego_y_m=f(0.0), ego_v_mps=f(v),
         ego_v_prev_mps=f(v if v_prev is None else v_prev),
         cut_x_m=f(gap_m + 4.3), cut_y_m=f(dy_m), cut_vx_mps=f(vc), cut_vy_mps=f(vy),
-        length_m=f(4.3), width_m=f(1.9), freq_hz=f(10.0),
+        length_m=f(4.3), width_m=f(1.9), freq_hz=f(10.0), cut_length_m=f(4.3),
+        cut_width_m=f(1.9),
     )
 
 

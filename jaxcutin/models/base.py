@@ -26,7 +26,11 @@ import jax.numpy as jnp
 
 
 class Obs(NamedTuple):
-    """The state a model reads at loop index ``i`` (scalars of one case)."""
+    """The state a model reads at loop index ``i`` (scalars of one case).
+
+    ``cut_*`` is the vehicle the ego watches: the cut-in car, or in the lane
+    scenarios the car ahead (:mod:`jaxcutin.lane`).
+    """
 
     ego_x_m: Any
     ego_y_m: Any
@@ -36,9 +40,11 @@ class Obs(NamedTuple):
     cut_y_m: Any
     cut_vx_mps: Any
     cut_vy_mps: Any
-    length_m: Any
+    length_m: Any  # the ego's
     width_m: Any
     freq_hz: Any
+    cut_length_m: Any  # the other vehicle's (JRC-FSM's stopped car is 5 m long)
+    cut_width_m: Any
 
 
 class Check(NamedTuple):
@@ -59,10 +65,20 @@ class SafetyModel(NamedTuple):
     name: str
     params_cls: type
     init: Callable[[Any], Any]
-    check: Callable[[Any, Any, Obs], tuple[Check, Any]]
+    check: Callable[[Any, Any, Obs], tuple[Check, Any]]  # the cut-in check
     react: Callable[[Any, Any, Obs, Check], tuple[Any, Any]]
     writes_fuzzy: bool = False  # whether PFS/CFS are model outputs (FSM)
     stops_early: bool = False  # whether ``check`` may end a case (CC_human_driver)
+    # The lane scenarios (cut-out, car-following): the check JRC-FSM uses there and
+    # the model's own initial gap ``initial_gap_m(params, v_mps)`` (host, numpy). None
+    # where JRC-FSM defines no such comparison for the model.
+    lane_check: Callable[[Any, Any, Obs], tuple[Check, Any]] | None = None
+    initial_gap_m: Callable[[Any, Any], Any] | None = None
+
+
+def overlap(o: Obs):
+    """The crash test: the boxes overlap laterally and longitudinally."""
+    return (lat_gap_m(o) < 0) & (lon_gap_m(o) < 0)
 
 
 def py_min(a, b):
@@ -76,13 +92,13 @@ def py_max(a, b):
 
 
 def lat_gap_m(o: Obs):
-    """``abs(y_ego - y_cut) - w/2 - w/2``: lateral clearance between the boxes."""
-    return jnp.abs(o.ego_y_m - o.cut_y_m) - o.width_m / 2 - o.width_m / 2
+    """``abs(y_ego - y_cut) - w_ego/2 - w_cut/2``: lateral clearance between the boxes."""
+    return jnp.abs(o.ego_y_m - o.cut_y_m) - o.width_m / 2 - o.cut_width_m / 2
 
 
 def lon_gap_m(o: Obs):
-    """``abs(x_ego - x_cut) - l/2 - l/2``: longitudinal clearance between the boxes."""
-    return jnp.abs(o.ego_x_m - o.cut_x_m) - o.length_m / 2 - o.length_m / 2
+    """``abs(x_ego - x_cut) - l_ego/2 - l_cut/2``: longitudinal clearance between the boxes."""
+    return jnp.abs(o.ego_x_m - o.cut_x_m) - o.length_m / 2 - o.cut_length_m / 2
 
 
 def ego_ahead(o: Obs):

@@ -8,6 +8,9 @@ clearance is positive, or ``|gap_long / (v_ego - v_cut)| > critical_ttc``;
 in that last case the reference also ends the case at once (its
 ``large_TTC`` flag), which is part of every published CC_human_driver number.
 
+In the lane scenarios (cut-out, car-following) JRC-FSM's CC_human_driver check
+is always unsafe and its initial gap is ``2 s * v`` (``CC_distance``).
+
 react: ``reaction_time`` of releasing the pedal (``release_decel``, speed not
 clamped at 0), then the deceleration ramps by ``jerk`` to ``max_decel``.
 """
@@ -18,6 +21,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .base import (
     BrakeState,
@@ -49,7 +53,7 @@ def init(p: CCParams) -> BrakeState:
 def check(p: CCParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
     ahead = ego_ahead(o)
     lat_clear = lat_gap_m(o) > 0
-    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.length_m / 2
+    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
     large_ttc = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.critical_ttc_s
     stop = ~ahead & ~lat_clear & large_ttc
     zero = jnp.zeros_like(o.ego_v_mps)
@@ -67,4 +71,18 @@ def react(p: CCParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, 
     return jnp.where(running, v_release, v_brake), new
 
 
-MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react, stops_early=True)
+def lane_check(p: CCParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    """In JRC-FSM's lane scenarios CC_human_driver is never safe (``CC_check_safety``):
+    the ego reacts from the first step it watches the car ahead."""
+    zero = jnp.zeros_like(o.ego_v_mps)
+    unsafe = jnp.zeros_like(o.ego_v_mps, dtype=bool)
+    return Check(safe=unsafe, stop=unsafe, cfs=zero, pfs=zero), state
+
+
+def initial_gap_m(p: CCParams, v_mps):
+    """CC_human_driver's initial gap in the lane scenarios: 2 s of the ego's speed."""
+    return 2 * np.asarray(v_mps, dtype=np.float64)
+
+
+MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react, stops_early=True,
+                    lane_check=lane_check, initial_gap_m=initial_gap_m)

@@ -24,6 +24,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .base import (
     BrakeState,
@@ -86,7 +87,7 @@ def check(p: FSMParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
     closing_lat = -o.cut_vy_mps
     headway_lat = gap_lat / closing_lat
     headway_lon_gross = (
-        jnp.abs(o.ego_x_m - o.cut_x_m) + o.length_m / 2 + o.length_m / 2
+        jnp.abs(o.ego_x_m - o.cut_x_m) + o.length_m / 2 + o.cut_length_m / 2
     ) / (o.ego_v_mps - o.cut_vx_mps)
     lat_clear = (gap_lat > 0) & (
         (closing_lat <= 0) | (headway_lat > headway_lon_gross + p.lat_headway_margin_s)
@@ -116,4 +117,14 @@ def react(p: FSMParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array,
     return jnp.where(running, o.ego_v_mps, v_brake), new
 
 
-MODEL = SafetyModel("FSM", FSMParams, init, check, react, writes_fuzzy=True)
+def initial_gap_m(p: FSMParams, v_mps):
+    """FSM's own initial gap in the lane scenarios (JRC-FSM ``FSM_distance``), on the host."""
+    v = np.asarray(v_mps, dtype=np.float64)
+    rt, br_min, bl = (np.asarray(x, np.float64) for x in (p.reaction_time_s, p.br_min_mps2,
+                                                          p.bl_mps2))
+    return (v * rt + v**2 / (2 * br_min) - v**2 / (2 * bl) + p.margin_safe_dist_m
+            + p.margin_dist_m)
+
+
+MODEL = SafetyModel("FSM", FSMParams, init, check, react, writes_fuzzy=True,
+                    lane_check=check, initial_gap_m=initial_gap_m)

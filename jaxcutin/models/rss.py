@@ -25,6 +25,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .base import (
     BrakeState,
@@ -83,4 +84,18 @@ def react(p: RSSParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array,
     return jnp.where(running, o.ego_v_mps, v_brake), new
 
 
-MODEL = SafetyModel("RSS", RSSParams, init, check, react)
+def initial_gap_m(p: RSSParams, v_mps):
+    """RSS's own initial gap in the lane scenarios (JRC-FSM ``RSS_distance``), on the host.
+
+    The safe distance to a leader that brakes at ``max_brake`` for the reaction time.
+    """
+    v = np.asarray(v_mps, dtype=np.float64)
+    rt, a, d = (np.asarray(x, np.float64) for x in (p.reaction_time_s, p.max_accel_mps2,
+                                                    p.max_brake_mps2))
+    lead = np.where(v - rt * d > 0, v - rt * d, 0.0)
+    return (v * rt + a * rt**2 / 2 + (v + rt * a) ** 2 / (2 * d) + -(lead**2) / (2 * d)
+            + 1 / 2 * d * rt**2)
+
+
+MODEL = SafetyModel("RSS", RSSParams, init, check, react, lane_check=check,
+                    initial_gap_m=initial_gap_m)
