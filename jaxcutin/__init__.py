@@ -9,8 +9,9 @@ from ._config import configure_jax, configure_xla_flags
 configure_xla_flags()
 configure_jax()
 
-from . import models, scenario, simulate  # noqa: E402
-from .api import crash_table, summary, sweep, trace, traces  # noqa: E402
+from . import lane, models, scenario, simulate  # noqa: E402
+from .api import crash_table, lane_trace, summary, sweep, trace, traces  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["crash_table", "models", "scenario", "simulate", "summary", "sweep", "trace", "traces"]
+__all__ = ["crash_table", "lane", "lane_trace", "models", "scenario", "simulate", "summary",
+           "sweep", "trace", "traces"]

@@ -1,5 +1,8 @@
 """The user-facing API: sweep grids or arbitrary cases, trace chosen cases.
 
+Scenarios: ``cut_in`` (:mod:`jaxcutin.scenario`, :mod:`jaxcutin.simulate`) and the
+lane scenarios ``cut_out`` and ``car_following`` (:mod:`jaxcutin.lane`).
+
 Numerics live in :mod:`jaxcutin.simulate`; this module turns frames into
 per-case leaves, calls one compiled scan per model, and turns the outcome
 arrays back into a :class:`pandas.DataFrame`.
@@ -219,6 +222,28 @@ def trace(
                          "long_dist": [long_dist], "lat_vel": [lat_vel]})
     df, outcomes = traces(model, case, params, dtype)
     return df.drop(columns="case"), outcomes.iloc[0].to_dict()
+
+
+def lane_trace(scenario: str, model: str, params=None, dtype: str = "float64",
+               **case: float) -> tuple[pd.DataFrame, dict]:
+    """Per-step trace of one lane-scenario case and its outcome.
+
+    ``case`` holds the scenario's columns (:data:`jaxcutin.lane.CASE_COLUMNS`), e.g.
+    ``lane_trace("cut_out", "FSM", velocity=60, front_distance=30, lateral_velocities=-1)``.
+    """
+    names = scenario_models(scenario, [model])
+    np_dtype = check_dtype(dtype)
+    params = _check_params(names, None if params is None else {model: params})[model]
+    frame = lane.validate_cases(scenario, pd.DataFrame({k: [v] for k, v in case.items()}))
+    gaps = lane.initial_gaps(model, params, frame["velocity"].to_numpy() / 3.6)
+    out, rows = lane.run(scenario, model, lane.make_cases(scenario, frame, gaps, np_dtype),
+                         params, trace=True)
+    rows = {k: np.asarray(v)[0] for k, v in rows._asdict().items()}
+    steps = np.arange(len(rows["active"]))
+    df = pd.DataFrame({"step": steps, "time_s": steps / sc.FREQ_HZ, **rows})
+    df = df[df["active"]].reset_index(drop=True)
+    outcome = _lane_frame(scenario, model, frame, gaps, out).iloc[0].to_dict()
+    return df, outcome
 
 
 def crash_table(results: pd.DataFrame) -> pd.DataFrame:

@@ -52,13 +52,20 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
 
     o = sub.add_parser("one-case", help="one case, with a per-step trace")
+    o.add_argument("--scenario", default="cut_in",
+                   help="cut_in (default), cut_out or car_following")
     o.add_argument("--model", required=True)
-    o.add_argument("--ego-speed", type=float, required=True, help="ego speed, km/h")
-    o.add_argument("--cut-in-speed", type=float, required=True, help="cut-in speed, km/h")
-    o.add_argument("--lateral-speed", type=float, required=True,
-                   help="cut-in car's lateral speed towards the ego lane, m/s (>= 0)")
-    o.add_argument("--front-distance", type=float, required=True,
-                   help="initial gap between the bumpers, m")
+    o.add_argument("--ego-speed", type=float, required=True,
+                   help="ego speed, km/h (cut_out, car_following: both cars' speed)")
+    o.add_argument("--cut-in-speed", type=float, help="cut_in: cut-in speed, km/h")
+    o.add_argument("--lateral-speed", type=float,
+                   help="cut_in: lateral speed towards the ego lane, m/s (>= 0); cut_out: "
+                        "lateral speed of the car moving out, m/s (> 0)")
+    o.add_argument("--front-distance", type=float,
+                   help="cut_in: initial gap between the bumpers, m; cut_out: gap from the car "
+                        "moving out to the stopped car, m")
+    o.add_argument("--max-deceleration", type=float,
+                   help="car_following: the leader's deceleration, g")
     o.add_argument("--out", help="write the per-step trace to this CSV file")
     o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     return p
@@ -132,20 +139,54 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     return 0
 
 
+ONE_CASE_ARGS = {
+    "cut_in": {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
+               "long_dist": "--front-distance", "lat_vel": "--lateral-speed"},
+    "cut_out": {"velocity": "--ego-speed", "front_distance": "--front-distance",
+                "lateral_velocities": "--lateral-speed"},
+    "car_following": {"velocity": "--ego-speed", "max_deceleration": "--max-deceleration"},
+}
+
+
+def _one_case_values(a: argparse.Namespace) -> dict:
+    given = {"--ego-speed": a.ego_speed, "--cut-in-speed": a.cut_in_speed,
+             "--front-distance": a.front_distance, "--lateral-speed": a.lateral_speed,
+             "--max-deceleration": a.max_deceleration}
+    wanted = ONE_CASE_ARGS[a.scenario]
+    missing = [flag for flag in wanted.values() if given[flag] is None]
+    if missing:
+        raise ValueError(f"{a.scenario} needs {', '.join(missing)}")
+    extra = [f for f, v in given.items() if v is not None and f not in wanted.values()]
+    if extra:
+        raise ValueError(f"{', '.join(extra)} do(es) not apply to {a.scenario}")
+    values = {col: given[flag] for col, flag in wanted.items()}
+    if a.scenario == "cut_out":  # JRC-FSM's sign: the car moves out towards -y
+        values["lateral_velocities"] = -values["lateral_velocities"]
+    return values
+
+
+def _flag_message(msg: str, scenario: str) -> str:
+    for name, flag in ONE_CASE_ARGS[scenario].items():
+        msg = msg.replace(name, f"{flag} ({name})")
+    return msg.replace("; row 0 has", "; got")
+
+
 def cmd_one_case(a: argparse.Namespace) -> int:
     try:
-        model_registry.get(a.model)
+        sw.check_scenario(a.scenario)
+        sw.scenario_models(a.scenario, [a.model])
         sw.check_dtype(a.dtype)
-        sc.validate_one(ego_kmh=a.ego_speed, cut_in_kmh=a.cut_in_speed,
-                        long_dist=a.front_distance, lat_vel=a.lateral_speed)
+        values = _one_case_values(a)
+        if a.scenario == "cut_in":
+            sc.validate_one(**values)
+        else:
+            lane.validate_cases(a.scenario, pd.DataFrame({k: [v] for k, v in values.items()}))
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
-        msg = str(e)
-        for name, flag in (("ego_kmh", "--ego-speed"), ("cut_in_kmh", "--cut-in-speed"),
-                           ("long_dist", "--front-distance"), ("lat_vel", "--lateral-speed")):
-            msg = msg.replace(name, f"{flag} ({name})")
-        raise UsageError(msg.replace("; row 0 has", "; got")) from None
+        raise UsageError(_flag_message(str(e), a.scenario)) from None
 
+    if a.scenario != "cut_in":
+        return _lane_one_case(a, values, out)
     df, outcome = sw.trace(a.model, a.ego_speed, a.cut_in_speed, a.front_distance,
                            a.lateral_speed, dtype=a.dtype)
     print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
@@ -160,6 +201,27 @@ def cmd_one_case(a: argparse.Namespace) -> int:
     if a.model == "FSM":
         print(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
     print(f"steps run: {int(df['active'].sum())} of {len(df) - 1}")
+    return _write_trace(df, out)
+
+
+def _lane_one_case(a: argparse.Namespace, values: dict, out) -> int:
+    df, outcome = sw.lane_trace(a.scenario, a.model, dtype=a.dtype, **values)
+    desc = ", ".join(f"{k} {v:g}" for k, v in values.items())
+    print(f"model {a.model}, {a.scenario}: {desc}")
+    print(f"initial gap (the model's own): {outcome['initial_distance']:.2f} m")
+    print(f"crash: {'yes' if outcome['crash'] else 'no'}")
+    if a.scenario == "cut_out":
+        hit = "yes" if outcome["crash_front"] else "no"
+        print(f"the car moving out hit the stopped car: {hit}")
+    elif outcome["crash"]:
+        print(f"speed difference at the crash: {outcome['speed_difference']:.2f} m/s")
+    if a.model == "FSM":
+        print(f"PFS {outcome['pfs']:.3f}, CFS {outcome['cfs']:.3f}")
+    print(f"steps run: {len(df)} of {lane.LOOP_STEPS}")
+    return _write_trace(df, out)
+
+
+def _write_trace(df: pd.DataFrame, out) -> int:
     if out is not None:
         io.write_csv_atomic(df, out)
         print(f"wrote {len(df)} steps to {out}")

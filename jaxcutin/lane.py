@@ -264,7 +264,8 @@ def _cut_out_step(model, params, c: LaneCases, carry: LaneCarry, k):
         ahead_x_m=x, ahead_y_m=y, ahead_v_mps=o_front.cut_vx_mps,
         gap_long_m=jnp.where(ctl, model_base.lon_gap_m(o), model_base.lon_gap_m(o_front)),
         safe=jnp.where(ctl, chk.safe, True), crash_after=new.crash,
-        crash_front_after=new.crash_front, cfs=chk.cfs, pfs=chk.pfs,
+        crash_front_after=new.crash_front, cfs=jnp.where(ctl, chk.cfs, zero),
+        pfs=jnp.where(ctl, chk.pfs, zero),
     )
     return new, row
 

@@ -4,6 +4,7 @@
     python sweeps/bench.py --dtype float32 --runs 5
     python sweeps/bench.py --cli           # also the whole CLI command: wall time, peak memory
     python sweeps/bench.py --agreement     # float32 against float64, case by case
+    python sweeps/bench.py --scenario cut_out       # or car_following: its grid, its models
 
 Steady state is the median of ``--runs`` executions of the compiled scan (compile
 excluded). Case-steps count the scan's steps: every case runs the batch's full
@@ -27,21 +28,36 @@ import numpy as np
 import pandas as pd
 
 import jaxcutin
-from jaxcutin import api, scenario, simulate
+from jaxcutin import api, lane, scenario, simulate
 
 BASELINES = ["FSM", "RSS", "CC_human_driver", "Reg157"]
 
 
-def bench_models(models, dtype: str, runs: int, speed_range: str) -> pd.DataFrame:
-    frame = api.case_frame(speed_range)
-    cases = scenario.make_cases(frame, dtype=api.check_dtype(dtype))
-    n = cases.n
-    steps = simulate.HORIZON_SAMPLES + simulate.bucket_lead(cases.max_lead) + 1
+def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype):
+    """``(runner, scan steps)`` for one model."""
+    if scen == "cut_in":
+        steps = simulate.HORIZON_SAMPLES + simulate.bucket_lead(cases.max_lead) + 1
+        return simulate.prepare(name, cases), steps
+    params = jaxcutin.models.get(name).params_cls()
+    gaps = lane.initial_gaps(name, params, frame["velocity"].to_numpy() / 3.6)
+    leaves = lane.make_cases(scen, frame, gaps, dtype)
+    return lane.prepare(scen, name, leaves, params), lane.LOOP_STEPS
+
+
+def bench_models(models, dtype: str, runs: int, speed_range: str,
+                 scen: str = "cut_in") -> pd.DataFrame:
+    np_dtype = api.check_dtype(dtype)
+    if scen == "cut_in":
+        frame = api.case_frame(speed_range)
+        cases = scenario.make_cases(frame, dtype=np_dtype)
+    else:
+        frame, cases = lane.grid_frame(scen), None
+    n = len(frame)
     rows = []
     for name in models:
         simulate._COMPILED.clear()
         t0 = time.perf_counter()
-        execute = simulate.prepare(name, cases)
+        execute, steps = _runner(scen, name, frame, cases, np_dtype)
         compile_s = time.perf_counter() - t0
         execute().crash.block_until_ready()  # warm-up
         times = []
@@ -54,6 +70,7 @@ def bench_models(models, dtype: str, runs: int, speed_range: str) -> pd.DataFram
                      "run_s_median": med, "run_s_min": min(times),
                      "cases_per_s": n / med, "case_steps_per_s": n * steps / med})
     df = pd.DataFrame(rows)
+    steps = int(df["steps"].iloc[0])
     total = {"model": "ALL", "cases": int(df["cases"].sum()), "steps": steps,
              "compile_s": df["compile_s"].sum(), "run_s_median": df["run_s_median"].sum(),
              "run_s_min": df["run_s_min"].sum()}
@@ -62,12 +79,12 @@ def bench_models(models, dtype: str, runs: int, speed_range: str) -> pd.DataFram
     return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
 
 
-def bench_cli(models: str, repeats: int) -> pd.DataFrame:
+def bench_cli(models: str, repeats: int, scen: str = "cut_in") -> pd.DataFrame:
     rows = []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "jaxcutin", "sweep", "--scenario", "cut_in", "--range",
-                   "all", "--models", models, "--out", out]
+            cmd = [sys.executable, "-m", "jaxcutin", "sweep", "--scenario", scen, "--models",
+                   models, "--out", out]
             before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
             t = time.perf_counter()
             subprocess.run(cmd, check=True, capture_output=True)
@@ -98,7 +115,8 @@ def agreement(models) -> pd.DataFrame:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", default=",".join(BASELINES))
+    ap.add_argument("--scenario", default="cut_in", help="cut_in, cut_out or car_following")
+    ap.add_argument("--models", default=None, help="default: the scenario's models")
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--range", dest="speed_range", default="all")
@@ -108,20 +126,23 @@ def main() -> None:
     a = ap.parse_args()
     if a.runs < 1:
         ap.error("--runs must be >= 1")
-    models = jaxcutin.models.resolve(a.models)
+    models = api.scenario_models(a.scenario, a.models)
+    a.models = ",".join(models)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}, jax {__import__('jax').__version__}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     pd.set_option("display.width", 160)
-    df = bench_models(models, a.dtype, a.runs, a.speed_range)
-    print(f"\nper model, range {a.speed_range}, {a.dtype}, median of {a.runs} runs:")
+    df = bench_models(models, a.dtype, a.runs, a.speed_range, a.scenario)
+    what = f"range {a.speed_range}" if a.scenario == "cut_in" else "its grid"
+    print(f"\n{a.scenario}, per model, {what}, {a.dtype}, median of {a.runs} runs:")
     print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}" if v < 1e4 else f"{v:,.0f}"))
     if a.cli:
-        cli = bench_cli(a.models, a.cli_repeats)
-        print(f"\nCLI `jaxcutin sweep --range all --models {a.models}` x{a.cli_repeats}:")
+        cli = bench_cli(a.models, a.cli_repeats, a.scenario)
+        print(f"\nCLI `jaxcutin sweep --scenario {a.scenario} --models {a.models}` "
+              f"x{a.cli_repeats}:")
         print(f"wall median {cli['wall_s'].median():.2f} s (min {cli['wall_s'].min():.2f}), "
               f"peak RSS {cli['peak_rss_mb'].max():.0f} MB")
-    if a.agreement:
+    if a.agreement and a.scenario == "cut_in":
         print("\nfloat32 against float64, both grids:")
         print(agreement(models).to_string(index=False))
 
