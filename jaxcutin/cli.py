@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
                                    "velocity")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+    s.add_argument("--plot", action="store_true",
+                   help="also draw OUT/{scenario}_crash_map.png (grids only)")
 
     o = sub.add_parser("one-case", help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
@@ -129,6 +131,10 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         io.write_summary(sw.summary(results), out, a.scenario)
         io.write_csv_atomic(results, out / f"{a.scenario}_results.csv")
         _err(f"wrote {n} JRC-layout files, summary.csv and {a.scenario}_results.csv under {out}")
+        if a.plot:
+            from .plots import crash_maps
+
+            _err(f"wrote {crash_maps(results, a.scenario, out / f'{a.scenario}_crash_map.png')}")
     _print_table(results)
     compile_s = sum(t["compile_s"] for t in timing.values())
     run_s = sum(t["run_s"] for t in timing.values())

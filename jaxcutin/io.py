@@ -41,20 +41,25 @@ def check_out_file(path: str | os.PathLike) -> Path:
     return p
 
 
-def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Path:
-    """``df.to_csv(path)`` through a temporary file and a rename."""
+def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
+    """Call ``write(file)`` on a temporary file beside ``path``, then rename it to ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", newline="") as f:
-            df.to_csv(f, index=False, **kwargs)
+        with os.fdopen(fd, mode, **({"newline": ""} if "b" not in mode else {})) as f:
+            write(f)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
     return path
+
+
+def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Path:
+    """``df.to_csv(path)`` through a temporary file and a rename."""
+    return replace_atomic(path, lambda f: df.to_csv(f, index=False, **kwargs), mode="w")
 
 
 def jrc_frames(results: pd.DataFrame):

@@ -129,3 +129,20 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
         io.write_csv_atomic(Boom({"a": [1]}), target)
     assert target.read_text() == "old\n"
     assert [p.name for p in tmp_path.iterdir()] == ["x.csv"]
+
+
+def test_plot_option_and_map_data(tmp_path, grid_results):
+    from jaxcutin import plots
+
+    data = plots.map_data(grid_results, "cut_in")
+    summ = __import__("jaxcutin").summary(grid_results).set_index(
+        ["model", "speed_range", "ego_kmh", "cut_in_kmh"])
+    m = data[("FSM", "high")]
+    assert m.loc[10, 90] == pytest.approx(summ.loc[("FSM", "high", 90, 10), "crash_pct"])
+    assert m.loc[10, 90] == pytest.approx(170 / 1080 * 100)  # the paper's 90/10 FSM row
+    path = plots.crash_maps(grid_results, "cut_in", tmp_path / "map.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = tmp_path / "o"
+    assert cli.main(["sweep", "--scenario", "car_following", "--models", "RSS", "--out",
+                     str(out), "--plot"]) == 0
+    assert (out / "car_following_crash_map.png").stat().st_size > 10_000
