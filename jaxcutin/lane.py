@@ -41,7 +41,7 @@ from . import models as model_registry
 from . import scenario as sc
 from .models import base as model_base
 from .models.base import Obs, py_max
-from .simulate import _barrier, cached_compile, control
+from .simulate import cached_compile, compute_once, control
 
 LOOP_STEPS = sc.HORIZON_SAMPLES - 1  # JRC-FSM: for i in range(iterations - 1)
 G_MPS2 = 9.81
@@ -310,7 +310,7 @@ def _car_following_step(model, params, c: LaneCases, carry: LaneCarry, k):
 def _control(model, params, c: LaneCases, carry: LaneCarry, o: Obs):
     chk, v_next, state = control(model, model.lane_check, params, o, carry.model_state,
                                  carry.was_unsafe, c.v_mps, c.follow_accel_mps2, c.one)
-    v_next, state = _barrier((v_next, state), c.one)
+    v_next, state = compute_once((v_next, state), c.one)
     return chk, v_next, state, model_base.overlap(o)
 
 

@@ -106,15 +106,15 @@ class TraceRow(NamedTuple):
     pfs: Any
 
 
-def _barrier(tree, one):
+def compute_once(tree, one):
     """Mark values for XLA to compute once per step and store.
 
     XLA's CPU fusion copies cheap element-wise producers into every consumer, so a
     value read by several outputs (the cut-in state, the model's verdict, the new
     speed) would be recomputed by each. A division is "expensive" to XLA and is
     never duplicated; dividing by a per-case array of ones is exact, so the value
-    is unchanged and computed once. Measured: 2.5x faster steady state (1.7 s ->
-    0.7 s for the four models on both grids, before the lead-in split).
+    is unchanged and computed once. Measured: 2.5x faster steady state (4.4 s ->
+    1.7 s for the four models on both grids, before the lead-in split).
     """
 
     def mat(x):
@@ -207,7 +207,7 @@ def control(model, check, params, o: Obs, model_state, was_unsafe, v_plan_next, 
     safe after an earlier unsafe step: hold the speed; unsafe: the model reacts
     (only then does its reaction state advance).
     """
-    chk, state_checked = _barrier(check(params, model_state, o), one)
+    chk, state_checked = compute_once(check(params, model_state, o), one)
     v_react, state_reacted = model.react(params, state_checked, o, chk)
     v = o.ego_v_mps
     step_a = follow_accel / o.freq_hz
@@ -222,7 +222,7 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
     n_samples = HORIZON_SAMPLES + c.lead_len + 1
     valid = k < n_samples
     active = (k < n_samples - 1) & ~carry.stopped
-    cut_x, cut_y, cut_vy = _barrier(_cut_in_state(c, lead, carry, k), c.one)
+    cut_x, cut_y, cut_vy = compute_once(_cut_in_state(c, lead, carry, k), c.one)
     ego_y = jnp.zeros_like(carry.ego_x_m)  # the ego keeps to y = 0
     ttc = ttc_2d(c, carry.ego_x_m, carry.ego_v_mps, ego_y, cut_x, cut_y, cut_vy)
     min_ttc = jnp.where(valid, jnp.fmin(carry.min_ttc_s, ttc), carry.min_ttc_s)
@@ -241,7 +241,7 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
     state_next = jax.tree.map(
         lambda a, old: jnp.where(active, a, old), state_next, carry.model_state
     )
-    v_next, state_next = _barrier((v_next, state_next), c.one)
+    v_next, state_next = compute_once((v_next, state_next), c.one)
     overlap = model_base.overlap(o)
     hit = active & overlap
     crash_type = jnp.where(
