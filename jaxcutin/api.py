@@ -25,7 +25,7 @@ BASELINES = ("FSM", "RSS", "CC_human_driver", "Reg157")
 DTYPES = {"float64": np.float64, "float32": np.float32}
 
 RESULT_COLUMNS = [
-    "model", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
+    "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
     "crash", "crash_type", "min_ttc", "pfs", "cfs",
     "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
 ]
@@ -80,10 +80,12 @@ def case_frame(speed_range: str = "all", cases: pd.DataFrame | None = None) -> p
     return pd.concat([sc.grid_frame(r) for r in sc.speed_ranges(speed_range)], ignore_index=True)
 
 
-def _outcome_frame(model: str, frame: pd.DataFrame, out: simulate.Outcome) -> pd.DataFrame:
+def _outcome_frame(model: str, frame: pd.DataFrame, out: simulate.Outcome,
+                   protocol: str = "jrc") -> pd.DataFrame:
     writes_fuzzy = model_registry.get(model).writes_fuzzy
     res = frame.copy()
     res.insert(0, "model", model)
+    res.insert(1, "protocol", protocol)
     res["crash"] = np.asarray(out.crash)
     res["crash_type"] = np.asarray(out.crash_type).astype(np.int64)
     res["min_ttc"] = np.asarray(out.min_ttc_s, dtype=np.float64)
@@ -104,6 +106,7 @@ def sweep(
     params: Mapping | None = None,
     dtype: str = "float64",
     progress: Callable[[str], None] | None = None,
+    protocol: str = "jrc",
 ) -> pd.DataFrame:
     """Run every case with every model; one row per (model, case).
 
@@ -121,6 +124,8 @@ def sweep(
     params: ``{model name: its params dataclass}`` to replace the literature defaults.
     dtype: ``"float64"`` (default, equal to the reference) or ``"float32"``.
     progress: called with one line per model (for example ``print``).
+    protocol: cut-in only: ``"jrc"`` (default) ends cases as JRC-FSM does, CC_human_driver's
+        early stop included; ``"full"`` ends no case before its horizon.
 
     Returns a frame with :data:`RESULT_COLUMNS` (cut-in) or
     :data:`LANE_RESULT_COLUMNS` (lane scenarios); ``df.attrs["timing"]`` holds each
@@ -128,6 +133,10 @@ def sweep(
     """
     names = scenario_models(scenario, models)
     np_dtype = check_dtype(dtype)
+    simulate.check_protocol(protocol)
+    if scenario != "cut_in" and protocol != "jrc":
+        raise ValueError(f"protocol 'full' is for cut_in only; {scenario} cases end as "
+                         "JRC-FSM ends them (at standstill or a crash)")
     all_params = _check_params(names, params)
     if scenario == "cut_in":
         frame = case_frame(speed_range, cases)
@@ -140,7 +149,7 @@ def sweep(
     for name in names:
         t0 = time.perf_counter()
         if scenario == "cut_in":
-            execute = simulate.prepare(name, leaves, all_params[name])
+            execute = simulate.prepare(name, leaves, all_params[name], protocol=protocol)
         else:
             gaps = lane.initial_gaps(name, all_params[name], frame["velocity"].to_numpy() / 3.6)
             execute = lane.prepare(scenario, name, lane.make_cases(scenario, frame, gaps,
@@ -155,7 +164,7 @@ def sweep(
                 f"{name}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases in {t2 - t1:.2f} s"
             )
         if scenario == "cut_in":
-            parts.append(_outcome_frame(name, frame, out))
+            parts.append(_outcome_frame(name, frame, out, protocol))
         else:
             parts.append(_lane_frame(scenario, name, frame, gaps, out))
     result = pd.concat(parts, ignore_index=True)
@@ -179,8 +188,8 @@ def _lane_frame(scenario: str, model: str, frame: pd.DataFrame, gaps: np.ndarray
     return res[LANE_RESULT_COLUMNS[scenario]]
 
 
-def traces(model: str, cases: pd.DataFrame, params=None,
-           dtype: str = "float64") -> tuple[pd.DataFrame, pd.DataFrame]:
+def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
+           protocol: str = "jrc") -> tuple[pd.DataFrame, pd.DataFrame]:
     """Per-step traces of chosen cases (one batched scan) and their outcomes.
 
     Returns ``(steps, outcomes)``: ``steps`` has one row per case and sample, with a
@@ -191,7 +200,7 @@ def traces(model: str, cases: pd.DataFrame, params=None,
     np_dtype = check_dtype(dtype)
     frame = sc.validate_cases(cases).reset_index(drop=True)
     leaves = sc.make_cases(frame, dtype=np_dtype)
-    out, rows = simulate.run(model, leaves, params, trace=True)
+    out, rows = simulate.run(model, leaves, params, trace=True, protocol=protocol)
     rows = {k: np.asarray(v) for k, v in rows._asdict().items()}
     n, n_steps = rows["valid"].shape
     steps = np.tile(np.arange(n_steps), n)
@@ -205,7 +214,7 @@ def traces(model: str, cases: pd.DataFrame, params=None,
     df["jerk_mps3"] = jerk.where(df["active"])
     df["decel_mps2"] = df["decel_mps2"].where(df["active"])
     return df, _outcome_frame(model, frame.assign(speed_range="custom")[
-        ["speed_range", *sc.CASE_COLUMNS]], out)
+        ["speed_range", *sc.CASE_COLUMNS]], out, protocol)
 
 
 def trace(
@@ -216,11 +225,12 @@ def trace(
     lat_vel: float,
     params=None,
     dtype: str = "float64",
+    protocol: str = "jrc",
 ) -> tuple[pd.DataFrame, dict]:
     """Per-step trace of one case and its outcome (the same numbers a sweep gives)."""
     case = pd.DataFrame({"ego_kmh": [ego_kmh], "cut_in_kmh": [cut_in_kmh],
                          "long_dist": [long_dist], "lat_vel": [lat_vel]})
-    df, outcomes = traces(model, case, params, dtype)
+    df, outcomes = traces(model, case, params, dtype, protocol)
     return df.drop(columns="case"), outcomes.iloc[0].to_dict()
 
 
@@ -247,8 +257,12 @@ def lane_trace(scenario: str, model: str, params=None, dtype: str = "float64",
 
 
 def crash_table(results: pd.DataFrame) -> pd.DataFrame:
-    """Crash % by model (rows) and speed range (columns), as the paper's first table."""
-    g = results.groupby(["model", "speed_range"], sort=False)["crash"].mean().mul(100)
+    """Crash % by model (rows) and speed range (columns), as the paper's first table.
+
+    With several protocols in ``results``, the rows are (model, protocol).
+    """
+    rows = ["model"] + (["protocol"] if results["protocol"].nunique() > 1 else [])
+    g = results.groupby([*rows, "speed_range"], sort=False)["crash"].mean().mul(100)
     return g.unstack("speed_range")
 
 
@@ -266,7 +280,7 @@ def summary(results: pd.DataFrame) -> pd.DataFrame:
         out = results.groupby(keys, sort=False).agg(**agg).reset_index()
         out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
         return out
-    keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
+    keys = ["model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh"]
     g = results.groupby(keys, sort=False)
     out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()
     out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]

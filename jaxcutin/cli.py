@@ -13,7 +13,7 @@ import time
 import pandas as pd
 
 from . import api as sw
-from . import io, lane
+from . import io, lane, simulate
 from . import models as model_registry
 from . import scenario as sc
 
@@ -50,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                                    "velocity")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+    s.add_argument("--protocol", default="jrc",
+                   help="cut_in: jrc (default; cases end as JRC-FSM ends them) or full (no case "
+                        "ends before its horizon; files go to OUT/full/)")
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
 
@@ -68,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
                         "moving out to the stopped car, m")
     o.add_argument("--max-deceleration", type=float,
                    help="car_following: the leader's deceleration, g")
+    o.add_argument("--protocol", default="jrc", help="cut_in: jrc (default) or full")
     o.add_argument("--out", help="write the per-step trace to this CSV file")
     o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     return p
@@ -106,6 +110,10 @@ def cmd_sweep(a: argparse.Namespace) -> int:
             raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
         names = sw.scenario_models(a.scenario, None if a.models is None else a.models)
         sw.check_dtype(a.dtype)
+        simulate.check_protocol(a.protocol)
+        if a.scenario != "cut_in" and a.protocol != "jrc":
+            raise ValueError(f"--protocol full is for cut_in only; {a.scenario} cases end as "
+                             "JRC-FSM ends them")
         cases = None
         if a.cases:
             raw = _read_cases(a.cases)
@@ -120,13 +128,15 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
     results = sw.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
-        dtype=a.dtype, progress=_err,
+        dtype=a.dtype, progress=_err, protocol=a.protocol,
     )
     timing = results.attrs["timing"]
     if cases is not None:
         path = io.write_csv_atomic(results, out / "cases_results.csv")
         _err(f"wrote {path}")
     else:
+        if a.protocol != "jrc":
+            out = out / a.protocol
         n = io.write_jrc_layout(results, out, a.scenario)
         io.write_summary(sw.summary(results), out, a.scenario)
         io.write_csv_atomic(results, out / f"{a.scenario}_results.csv")
@@ -182,6 +192,9 @@ def cmd_one_case(a: argparse.Namespace) -> int:
         sw.check_scenario(a.scenario)
         sw.scenario_models(a.scenario, [a.model])
         sw.check_dtype(a.dtype)
+        simulate.check_protocol(a.protocol)
+        if a.scenario != "cut_in" and a.protocol != "jrc":
+            raise ValueError(f"--protocol full is for cut_in only, not {a.scenario}")
         values = _one_case_values(a)
         if a.scenario == "cut_in":
             sc.validate_one(**values)
@@ -194,7 +207,7 @@ def cmd_one_case(a: argparse.Namespace) -> int:
     if a.scenario != "cut_in":
         return _lane_one_case(a, values, out)
     df, outcome = sw.trace(a.model, a.ego_speed, a.cut_in_speed, a.front_distance,
-                           a.lateral_speed, dtype=a.dtype)
+                           a.lateral_speed, dtype=a.dtype, protocol=a.protocol)
     print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
           f"gap {a.front_distance:g} m, lateral {a.lateral_speed:g} m/s")
     crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"

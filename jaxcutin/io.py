@@ -111,20 +111,26 @@ def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in")
 def write_summary(summary: pd.DataFrame, out: Path, scenario: str) -> Path:
     """Write ``out/summary.csv``, keeping the rows of other scenarios already there.
 
-    The first column is ``scenario``; each scenario keeps its own columns (cut-in:
+    Rows of the same scenario and protocol are replaced. The first column is
+    ``scenario``, then ``model, protocol``; each scenario keeps its own columns (cut-in:
     ``speed_range, ego_kmh, cut_in_kmh, ... avg_min_ttc``; lane scenarios:
     ``velocity, ..., crash_pct``), empty in the other scenarios' rows.
     """
     path = out / "summary.csv"
     new = summary.drop(columns="scenario", errors="ignore")
     new.insert(0, "scenario", scenario)
+    if "protocol" not in new.columns:
+        new.insert(2, "protocol", "jrc")
     if path.exists():
         try:
             old = pd.read_csv(path)
         except (pd.errors.ParserError, pd.errors.EmptyDataError):
             old = None
         if old is not None and "scenario" in old.columns:
-            kept = old[old["scenario"] != scenario].dropna(axis=1, how="all")
+            protocol = old["protocol"] if "protocol" in old.columns else "jrc"
+            same = (old["scenario"] == scenario) & pd.Series(protocol, index=old.index).isin(
+                new["protocol"].unique())
+            kept = old[~same].dropna(axis=1, how="all")
             if len(kept):
                 new = pd.concat([kept, new], ignore_index=True)
     return write_csv_atomic(new, path)

@@ -248,7 +248,7 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
         hit & ~carry.crash, jnp.where(carry.ego_x_m > cut_x, 1, 2), carry.crash_type
     )
     unsafe_now = active & ~chk.safe
-    stop_now = active & chk.stop
+    stop_now = active & chk.stop if model.stops_early else jnp.zeros_like(active)
     keep_fuzzy = active & ~stop_now  # the reference breaks before taking the step's maxima
 
     # The next index: the simulated sample, or the ego's plan once the loop has ended
@@ -312,9 +312,25 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
     return new, row
 
 
-def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInCases):
-    """One case over the whole horizon: its :class:`Outcome` (and per-step rows if ``trace``)."""
+PROTOCOLS = ("jrc", "full")
+
+
+def check_protocol(protocol: str) -> str:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
+    return protocol
+
+
+def simulate_case(model_name: str, max_lead: int, trace: bool, protocol: str, params,
+                  c: CutInCases):
+    """One case over the whole horizon: its :class:`Outcome` (and per-step rows if ``trace``).
+
+    ``protocol``: ``"jrc"`` ends cases as JRC-FSM does (CC_human_driver's early stop);
+    ``"full"`` ends no case before its horizon.
+    """
     model = model_registry.get(model_name)
+    if protocol == "full":
+        model = model._replace(stops_early=False)
     lead = lead_in(c, max_lead + 1)
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
@@ -360,9 +376,9 @@ def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInC
     return (out, rows) if trace else out
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
-def _run(model_name: str, max_lead: int, trace: bool, params, cases: CutInCases):
-    return jax.vmap(partial(simulate_case, model_name, max_lead, trace))(params, cases)
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _run(model_name: str, max_lead: int, trace: bool, protocol: str, params, cases: CutInCases):
+    return jax.vmap(partial(simulate_case, model_name, max_lead, trace, protocol))(params, cases)
 
 
 def broadcast_params(params, n: int, dtype=np.float64):
@@ -422,20 +438,22 @@ def cached_compile(run_fn, static: tuple, model_name: str, cases, params=None):
     return execute
 
 
-def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False):
+def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False,
+            protocol: str = "jrc"):
     """Compile (or reuse) the cut-in scan for ``cases``; return a function that runs it.
 
     The function returns what :func:`run` returns.
     """
-    static = (model_name, bucket_lead(cases.max_lead), bool(trace))
+    static = (model_name, bucket_lead(cases.max_lead), bool(trace), check_protocol(protocol))
     return cached_compile(_run, static, model_name, cases, params)
 
 
-def run(model_name: str, cases: CutInCases, params=None, trace: bool = False):
+def run(model_name: str, cases: CutInCases, params=None, trace: bool = False,
+        protocol: str = "jrc"):
     """Simulate every case of ``cases`` with one model: one jitted, vmapped scan.
 
     ``params`` defaults to the model's literature defaults; leaves may be scalars
     or per-case arrays. Returns an :class:`Outcome` of arrays ``(n,)``; with
     ``trace=True`` also :class:`TraceRow` arrays ``(n, steps)``.
     """
-    return prepare(model_name, cases, params, trace)()
+    return prepare(model_name, cases, params, trace, protocol)()

@@ -33,7 +33,7 @@ def test_sweep_cases_file(tmp_path, cases_file):
     assert r.returncode == 0, r.stderr
     df = pd.read_csv(out / "cases_results.csv")
     assert len(df) == 6
-    assert list(df.columns[:6]) == ["model", "speed_range", "ego_kmh", "cut_in_kmh",
+    assert list(df.columns[:7]) == ["model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh",
                                     "long_dist", "lat_vel"]
     assert {"peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s"} <= set(df.columns)
     assert "Crash % by model" in r.stdout and "compile" in r.stdout
@@ -48,8 +48,8 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     files = sorted((out / "cut_in_low_speed").glob("*.csv"))
     assert len(files) == 15
     summ = pd.read_csv(out / "summary.csv")
-    assert list(summ.columns) == ["scenario", "model", "speed_range", "ego_kmh", "cut_in_kmh",
-                                  "cases", "crashes", "crash_pct", "avg_min_ttc"]
+    assert list(summ.columns) == ["scenario", "model", "protocol", "speed_range", "ego_kmh",
+                                  "cut_in_kmh", "cases", "crashes", "crash_pct", "avg_min_ttc"]
     assert summ["cases"].sum() == 15_930
     assert "23.4" in r.stdout  # CC_human_driver's low-speed crash % in the paper
 

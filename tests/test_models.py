@@ -125,7 +125,7 @@ def test_jit_equals_no_jit(model):
     jitted = simulate.run(model, cases)
     params = simulate.broadcast_params(models.get(model).params_cls(), cases.n)
     with jax.disable_jit():
-        plain = simulate._run(model, cases.max_lead, False, params, cases)
+        plain = simulate._run(model, cases.max_lead, False, "jrc", params, cases)
     for a, b in zip(jitted, plain, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -209,3 +209,22 @@ def test_traces_of_chosen_cases_match_single_traces():
         part = steps[steps["case"] == i].drop(columns="case").reset_index(drop=True)
         pd.testing.assert_frame_equal(part, one)
         assert outcomes.iloc[i]["min_ttc"] == outcome["min_ttc"]
+
+
+def test_full_protocol_ends_no_case_early():
+    cases = CASES
+    for model in BASELINES:
+        jrc = jaxcutin.sweep(models=[model], cases=cases)
+        full = jaxcutin.sweep(models=[model], cases=cases, protocol="full")
+        assert (full["protocol"] == "full").all() and (jrc["protocol"] == "jrc").all()
+        if model != "CC_human_driver":  # only CC_human_driver ends cases early
+            pd.testing.assert_frame_equal(jrc.drop(columns="protocol"),
+                                          full.drop(columns="protocol"))
+    steps, _ = jaxcutin.traces("CC_human_driver", cases, protocol="full")
+    n = steps.groupby("case")["active"].sum().to_numpy()
+    lead = scenario.lead_in_length(cases["lat_vel"].to_numpy())
+    np.testing.assert_array_equal(n, 350 + lead)  # every loop step runs
+    steps_jrc, _ = jaxcutin.traces("CC_human_driver", cases)
+    assert (steps_jrc.groupby("case")["active"].sum().to_numpy() <= n).all()
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        jaxcutin.sweep(models=["RSS"], cases=cases, protocol="half")
