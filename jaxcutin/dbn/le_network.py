@@ -1,0 +1,189 @@
+"""The DBN's lateral-evidence (LE) network and its exact forward filter.
+
+Groundwork for the DBN model (issue "The DBN safety model"): the network and
+the filter are complete and tested against independent oracles; the DBN's
+decision, its place in the simulator and its calibration are not built yet.
+
+The network, per 0.1 s time slice (the paper's table "LE Nodes and State
+Discretization"; the paper built it in HUGIN and published no network file):
+
+* hidden ``dy0`` (``dy0_lat, real``): lateral distance of the cut-in car to the
+  ego lane, bins -2.0 .. 2.0 m every 0.1 m (41 states);
+* hidden ``V`` (``V_lat, real``): its lateral speed, -1.9 .. 0.5 m/s every 0.1 m/s
+  (25 states; negative is towards the ego lane);
+* measured ``dy0_mess`` (-1.0 .. 1.9 m, 30 states) and ``V_mess`` (-1.8 .. 0.4 m/s,
+  23 states), children of their hidden node;
+* ``LE``: ``P(LE | V, dy0) = min(P1 * P2, 1)``, ``P1 = s_v / (s_v + exp(m_v V))``,
+  ``P2 = s_o / (s_o + exp(m_o dy0))``, at the bin values.
+
+Choices the paper leaves open, and why:
+
+* measurement CPTs ``P(mess | real)`` are discretised Gaussians around the real
+  bin's value with the sigma node's value (default 0.025, the middle of the
+  state 0.001 - 0.05), truncated at ``truncate`` sigmas and renormalised, so a
+  measurement only ever touches a few bins (the support an efficient filter
+  needs); the outer measured bins take the tails;
+* the sigma nodes are taken as known (evidence), so they are parameters here;
+* temporal links: ``dy0(t) | dy0(t-1), V(t-1)`` moves by ``V dt``, mass split
+  linearly between the two neighbouring bins when the move is a fraction of a
+  bin, clipped at the range's ends; ``V(t) | V(t-1)`` is a discretised Gaussian
+  random walk with ``v_process_sigma_mps`` per step (the lateral acceleration's
+  noise times dt), truncated like the measurements;
+* ``A_lat``: the table lists its nodes but not their links; with the
+  simulator's exact lateral speed as evidence it adds no information about LE,
+  so it is not part of the hidden state (an open item for the DBN issue);
+* the prior of the first slice is uniform.
+
+The filter is exact for this network: ``belief_t ∝ L_t ⊙ T(belief_{t-1})``, with
+the transition applied per V column (a shift of the dy0 column) and then along V.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr
+
+
+def _bins(lo: float, hi: float, step: float) -> tuple[float, ...]:
+    n = int(round((hi - lo) / step)) + 1
+    return tuple(round(lo + i * step, 10) for i in range(n))
+
+
+@dataclasses.dataclass(frozen=True)
+class LEGrid:
+    """The discretisation (static: it fixes array shapes)."""
+
+    dy0: tuple[float, ...] = _bins(-2.0, 2.0, 0.1)
+    v: tuple[float, ...] = _bins(-1.9, 0.5, 0.1)
+    dy0_mess: tuple[float, ...] = _bins(-1.0, 1.9, 0.1)
+    v_mess: tuple[float, ...] = _bins(-1.8, 0.4, 0.1)
+    dt_s: float = 0.1
+    truncate: float = 4.0  # sigmas at which the Gaussian CPTs are cut
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.dy0), len(self.v)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LEParams:
+    """Continuous, differentiable parameters of the LE network."""
+
+    s_v: float = 0.062
+    m_v: float = 8.945
+    s_o: float = 3.386
+    m_o: float = 7.313
+    dy0_sigma_m: float = 0.025
+    v_sigma_mps: float = 0.025
+    v_process_sigma_mps: float = 0.05
+
+
+def le_cpd(p: LEParams, grid: LEGrid):
+    """``P(LE = true | dy0, V)`` on the grid, shape ``(n_dy0, n_v)``."""
+    dy0 = jnp.asarray(grid.dy0)[:, None]
+    v = jnp.asarray(grid.v)[None, :]
+    p1 = p.s_v / (p.s_v + jnp.exp(p.m_v * v))
+    p2 = p.s_o / (p.s_o + jnp.exp(p.m_o * dy0))
+    return jnp.minimum(p1 * p2, 1.0)
+
+
+def gaussian_cpt(centres, states, sigma, truncate: float):
+    """``P(state j | centre i)``: a Gaussian around each centre, truncated, binned.
+
+    Bin edges lie halfway between neighbouring states; the outer states extend to
+    infinity. Shape ``(n_centres, n_states)``; every row sums to 1.
+    """
+    centres = jnp.asarray(centres)[:, None]
+    states = np.asarray(states)
+    mid = (states[1:] + states[:-1]) / 2
+    lo = jnp.asarray(np.concatenate([[-np.inf], mid]))[None, :]
+    hi = jnp.asarray(np.concatenate([mid, [np.inf]]))[None, :]
+    lo = jnp.maximum(lo, centres - truncate * sigma)
+    hi = jnp.minimum(hi, centres + truncate * sigma)
+    mass = jnp.where(hi > lo, ndtr((hi - centres) / sigma) - ndtr((lo - centres) / sigma), 0.0)
+    return mass / jnp.sum(mass, axis=1, keepdims=True)
+
+
+def dy0_shift(grid: LEGrid) -> np.ndarray:
+    """``T[j, i, k] = P(dy0(t) = k | dy0(t-1) = i, V(t-1) = j)``: a move by ``V dt``."""
+    dy0 = np.asarray(grid.dy0)
+    step = dy0[1] - dy0[0]
+    n = len(dy0)
+    t = np.zeros((len(grid.v), n, n))
+    for j, v in enumerate(grid.v):
+        pos = (dy0 + v * grid.dt_s - dy0[0]) / step  # fractional bin index after the move
+        pos = np.clip(pos, 0, n - 1)
+        low = np.floor(pos + 1e-9).astype(int)
+        w = np.clip(pos - low, 0.0, 1.0)
+        w[np.abs(w) < 1e-9] = 0.0
+        high = np.minimum(low + 1, n - 1)
+        np.add.at(t[j], (np.arange(n), low), 1 - w)
+        np.add.at(t[j], (np.arange(n), high), w)
+    return t
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LECpts:
+    """The network's tables for one parameter set (arrays; see :func:`cpts`)."""
+
+    le: jax.Array  # (n_dy0, n_v)
+    dy0_mess: jax.Array  # (n_dy0, n_dy0_mess): P(mess | real)
+    v_mess: jax.Array  # (n_v, n_v_mess)
+    dy0_move: jax.Array  # (n_v, n_dy0, n_dy0)
+    v_walk: jax.Array  # (n_v, n_v): P(V(t) = k | V(t-1) = j)
+
+
+def cpts(p: LEParams, grid: LEGrid) -> LECpts:
+    return LECpts(
+        le=le_cpd(p, grid),
+        dy0_mess=gaussian_cpt(grid.dy0, grid.dy0_mess, p.dy0_sigma_m, grid.truncate),
+        v_mess=gaussian_cpt(grid.v, grid.v_mess, p.v_sigma_mps, grid.truncate),
+        dy0_move=jnp.asarray(dy0_shift(grid)),
+        v_walk=gaussian_cpt(grid.v, grid.v, p.v_process_sigma_mps, grid.truncate),
+    )
+
+
+def evidence_index(value, states) -> jax.Array:
+    """The measured node's state for a continuous reading: the nearest bin, clipped."""
+    lo, step, n = states[0], states[1] - states[0], len(states)
+    return jnp.clip(jnp.round((value - lo) / step), 0, n - 1).astype(jnp.int32)
+
+
+def likelihood(c: LECpts, e_dy0, e_v):
+    """``P(dy0_mess = e_dy0 | dy0) P(V_mess = e_v | V)`` over the hidden grid."""
+    return c.dy0_mess[:, e_dy0][:, None] * c.v_mess[:, e_v][None, :]
+
+
+def predict(c: LECpts, belief):
+    """One slice forward: dy0 moves by V dt, then V takes its random-walk step."""
+    moved = jnp.einsum("jik,ij->kj", c.dy0_move, belief)
+    return moved @ c.v_walk
+
+
+def filter_step(c: LECpts, belief, e_dy0, e_v, first=False):
+    """``(belief_t, P(LE | evidence up to t))``; ``first`` starts from the uniform prior."""
+    prior = jnp.where(first, jnp.full_like(belief, 1.0 / belief.size), predict(c, belief))
+    post = prior * likelihood(c, e_dy0, e_v)
+    post = post / jnp.sum(post)
+    return post, jnp.sum(post * c.le)
+
+
+def filter_sequence(c: LECpts, e_dy0, e_v):
+    """Filter a whole evidence sequence (arrays of state indices); P(LE) per slice."""
+    n_dy0, n_v = c.le.shape
+    b0 = jnp.full((n_dy0, n_v), 1.0 / (n_dy0 * n_v), dtype=c.le.dtype)
+
+    def body(belief, xs):
+        i, ed, ev = xs
+        belief, p_le = filter_step(c, belief, ed, ev, first=i == 0)
+        return belief, (belief, p_le)
+
+    idx = jnp.arange(jnp.shape(e_dy0)[0])
+    _, (beliefs, p_le) = jax.lax.scan(body, b0, (idx, jnp.asarray(e_dy0), jnp.asarray(e_v)))
+    return beliefs, p_le

@@ -1,0 +1,135 @@
+"""The LE network's exact forward filter against brute force and against pgmpy."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import numpy as np
+import pytest
+
+import jaxcutin  # noqa: F401  (float64)
+from jaxcutin.dbn import le_network as le
+
+SMALL = le.LEGrid(dy0=(-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3), v=(-1.5, -0.75, 0.0, 0.2, 0.5),
+                  dy0_mess=(-0.2, -0.1, 0.0, 0.1, 0.2), v_mess=(-1.0, -0.5, 0.0, 0.5))
+PARAMS = le.LEParams(dy0_sigma_m=0.08, v_sigma_mps=0.4, v_process_sigma_mps=0.6)
+
+
+def small_cpts():
+    return jax.tree.map(np.asarray, le.cpts(PARAMS, SMALL))
+
+
+def random_evidence(rng, n):
+    return (rng.integers(0, len(SMALL.dy0_mess), n), rng.integers(0, len(SMALL.v_mess), n))
+
+
+def brute_force(c, e_dy0, e_v):
+    """Posterior of the last slice by summing the unrolled network over every path."""
+    states = list(itertools.product(range(len(SMALL.dy0)), range(len(SMALL.v))))
+    n = len(e_dy0)
+    post = np.zeros(c.le.shape)
+    for path in itertools.product(states, repeat=n):
+        p = 1.0 / len(states)
+        for t, (d, v) in enumerate(path):
+            if t:
+                d0, v0 = path[t - 1]
+                p *= c.dy0_move[v0, d0, d] * c.v_walk[v0, v]
+            p *= c.dy0_mess[d, e_dy0[t]] * c.v_mess[v, e_v[t]]
+        post[path[-1]] += p
+    return post / post.sum()
+
+
+def test_cpts_are_distributions_and_moves_are_by_hand():
+    c = jax.tree.map(np.asarray, le.cpts(le.LEParams(), le.LEGrid()))
+    for table in (c.dy0_mess, c.v_mess, c.v_walk):
+        np.testing.assert_allclose(table.sum(axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(c.dy0_move.sum(axis=2), 1, atol=1e-12)
+    grid = le.LEGrid()
+    j = grid.v.index(-1.0)  # -1 m/s for 0.1 s: exactly one 0.1 m bin towards -2
+    i = grid.dy0.index(0.5)
+    assert c.dy0_move[j, i, grid.dy0.index(0.4)] == pytest.approx(1.0)
+    j = grid.v.index(-1.5)  # 0.15 m: half a bin further
+    assert c.dy0_move[j, i, grid.dy0.index(0.4)] == pytest.approx(0.5)
+    assert c.dy0_move[j, i, grid.dy0.index(0.3)] == pytest.approx(0.5)
+    assert c.dy0_move[j, 0, 0] == pytest.approx(1.0)  # clipped at the range's end
+    # truncation at 4 sigma (0.1 m) bounds the support: 3 measured bins per real bin
+    assert (c.dy0_mess[grid.dy0.index(0.5)] > 0).sum() == 3
+    assert c.dy0_mess[grid.dy0.index(0.5), grid.dy0_mess.index(0.5)] > 0.95
+
+
+def test_le_cpd_is_the_paper_sigmoid():
+    grid = le.LEGrid()
+    c = le.cpts(le.LEParams(), grid)
+    v, d = -0.8, 0.3
+    p1 = 0.062 / (0.062 + np.exp(8.945 * v))
+    p2 = 3.386 / (3.386 + np.exp(7.313 * d))
+    assert float(c.le[grid.dy0.index(d), grid.v.index(v)]) == pytest.approx(min(p1 * p2, 1))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_filter_equals_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    e_dy0, e_v = random_evidence(rng, 3)
+    c = small_cpts()
+    beliefs, p_le = le.filter_sequence(le.cpts(PARAMS, SMALL), e_dy0, e_v)
+    exact = brute_force(c, e_dy0, e_v)
+    np.testing.assert_allclose(np.asarray(beliefs[-1]), exact, rtol=0, atol=1e-12)
+    assert float(p_le[-1]) == pytest.approx(float((exact * c.le).sum()), abs=1e-12)
+
+
+def test_filter_equals_pgmpy_forward_inference():
+    pgmpy = pytest.importorskip("pgmpy")
+    from pgmpy.factors.discrete import TabularCPD
+    from pgmpy.inference import DBNInference
+    from pgmpy.models import DynamicBayesianNetwork as DBN
+
+    del pgmpy
+    c = small_cpts()
+    nd, nv = c.le.shape
+    ndm, nvm = c.dy0_mess.shape[1], c.v_mess.shape[1]
+    net = DBN()
+    net.add_edges_from([
+        (("D", 0), ("DM", 0)), (("V", 0), ("VM", 0)), (("D", 0), ("LE", 0)), (("V", 0), ("LE", 0)),
+        (("D", 0), ("D", 1)), (("V", 0), ("D", 1)), (("V", 0), ("V", 1)),
+    ])
+    le_table = np.stack([1 - c.le.reshape(-1), c.le.reshape(-1)])  # columns: D slowest
+    move = np.transpose(c.dy0_move, (2, 1, 0)).reshape(nd, nd * nv)  # [D1, (D0, V0)]
+    cpds = [
+        TabularCPD(("D", 0), nd, np.full((nd, 1), 1 / nd)),
+        TabularCPD(("V", 0), nv, np.full((nv, 1), 1 / nv)),
+        TabularCPD(("DM", 0), ndm, c.dy0_mess.T, evidence=[("D", 0)], evidence_card=[nd]),
+        TabularCPD(("VM", 0), nvm, c.v_mess.T, evidence=[("V", 0)], evidence_card=[nv]),
+        TabularCPD(("LE", 0), 2, le_table, evidence=[("D", 0), ("V", 0)],
+                   evidence_card=[nd, nv]),
+        TabularCPD(("D", 1), nd, move, evidence=[("D", 0), ("V", 0)], evidence_card=[nd, nv]),
+        TabularCPD(("V", 1), nv, c.v_walk.T, evidence=[("V", 0)], evidence_card=[nv]),
+    ]
+    net.add_cpds(*cpds)
+    net.initialize_initial_state()
+    rng = np.random.default_rng(11)
+    e_dy0, e_v = random_evidence(rng, 3)
+    evidence = {}
+    for t in range(3):
+        evidence[("DM", t)] = int(e_dy0[t])
+        evidence[("VM", t)] = int(e_v[t])
+    _, p_le = le.filter_sequence(le.cpts(PARAMS, SMALL), e_dy0, e_v)
+    inf = DBNInference(net)
+    for t in range(3):
+        ev = {k: v for k, v in evidence.items() if k[1] <= t}
+        got = inf.forward_inference([("LE", t)], ev)[("LE", t)].values[1]
+        assert float(p_le[t]) == pytest.approx(float(got), abs=1e-9), t
+
+
+def test_gradients_flow_through_the_sigmoid():
+    e_dy0 = le.evidence_index(np.array([1.2, 1.0, 0.8, 0.6]), le.LEGrid().dy0_mess)
+    e_v = le.evidence_index(np.array([-1.2, -1.2, -1.3, -1.3]), le.LEGrid().v_mess)
+
+    def p_last(s_v):
+        p = le.LEParams(s_v=s_v)
+        return le.filter_sequence(le.cpts(p, le.LEGrid()), e_dy0, e_v)[1][-1]
+
+    g = jax.grad(p_last)(0.062)
+    h = 1e-6
+    fd = (p_last(0.062 + h) - p_last(0.062 - h)) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-5)
