@@ -133,3 +133,26 @@ def test_gradients_flow_through_the_sigmoid():
     h = 1e-6
     fd = (p_last(0.062 + h) - p_last(0.062 - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_moving_window_filter_equals_dense_filter(seed):
+    """Exact, not approximate: the window always covers the likelihood's support."""
+    grid = le.LEGrid()
+    c = le.cpts(le.LEParams(), grid)
+    s = le.support(jax.tree.map(np.asarray, c))
+    assert (s.dy0_size, s.v_size) == (12, 3)  # 36 of the 1,025 joint states
+    rng = np.random.default_rng(seed)
+    n = 60
+    e_dy0 = rng.integers(0, len(grid.dy0_mess), n)  # arbitrary jumps included
+    e_v = rng.integers(0, len(grid.v_mess), n)
+    _, dense = le.filter_sequence(c, e_dy0, e_v)
+    window = le.window_sequence(s, c, e_dy0, e_v)
+    np.testing.assert_allclose(np.asarray(window), np.asarray(dense), rtol=0, atol=1e-12)
+    # a cut-in-like trajectory: the car crosses the boundary at 1 m/s
+    y = 0.8 - np.arange(n) * 0.1
+    e_dy0 = le.evidence_index(y, grid.dy0_mess)
+    e_v = le.evidence_index(np.full(n, -1.0), grid.v_mess)
+    _, dense = le.filter_sequence(c, e_dy0, e_v)
+    np.testing.assert_allclose(np.asarray(le.window_sequence(s, c, e_dy0, e_v)),
+                               np.asarray(dense), rtol=0, atol=1e-12)

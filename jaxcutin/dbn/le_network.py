@@ -41,6 +41,7 @@ the transition applied per V column (a shift of the dy0 column) and then along V
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -187,3 +188,88 @@ def filter_sequence(c: LECpts, e_dy0, e_v):
     idx = jnp.arange(jnp.shape(e_dy0)[0])
     _, (beliefs, p_le) = jax.lax.scan(body, b0, (idx, jnp.asarray(e_dy0), jnp.asarray(e_v)))
     return beliefs, p_le
+
+
+# ---- the same filter on a moving window --------------------------------------------------
+#
+# The posterior of a slice is zero wherever that slice's likelihood is zero, and the
+# truncated measurement tables make the likelihood's support a short run of bins
+# (see ``support``). A window that covers the likelihood's support of the current
+# readings therefore holds the whole posterior: filtering on it is exact, not an
+# approximation, and costs (window size)^2 instead of (grid size)^2 per step.
+
+
+@dataclasses.dataclass(frozen=True)
+class Support:
+    """Per measured state: the first real bin with nonzero likelihood, and the window."""
+
+    dy0_lo: tuple[int, ...]
+    v_lo: tuple[int, ...]
+    dy0_size: int  # window rows: the widest support over the measured states
+    v_size: int
+
+
+def support(c: LECpts) -> Support:
+    """The likelihood supports of concrete tables (host; fixes the window's shape)."""
+
+    def runs(table):
+        nz = np.asarray(table) > 0  # (n_real, n_mess)
+        lo = nz.argmax(axis=0)
+        hi = nz.shape[0] - 1 - nz[::-1].argmax(axis=0)
+        return tuple(int(x) for x in lo), int((hi - lo + 1).max())
+
+    d_lo, d_size = runs(c.dy0_mess)
+    v_lo, v_size = runs(c.v_mess)
+    return Support(d_lo, v_lo, d_size, v_size)
+
+
+class WindowBelief(NamedTuple):
+    belief: jax.Array  # (dy0_size, v_size)
+    dy0_at: jax.Array  # grid index of the window's first row
+    v_at: jax.Array
+
+
+def _window_at(s: Support, c: LECpts, e_dy0, e_v):
+    n_d, n_v = c.le.shape
+    d_at = jnp.minimum(jnp.asarray(s.dy0_lo)[e_dy0], n_d - s.dy0_size)
+    v_at = jnp.minimum(jnp.asarray(s.v_lo)[e_v], n_v - s.v_size)
+    return d_at, v_at
+
+
+def _window_likelihood(s: Support, c: LECpts, d_at, v_at, e_dy0, e_v):
+    ld = jax.lax.dynamic_slice(c.dy0_mess[:, e_dy0], (d_at,), (s.dy0_size,))
+    lv = jax.lax.dynamic_slice(c.v_mess[:, e_v], (v_at,), (s.v_size,))
+    return ld[:, None] * lv[None, :]
+
+
+def window_step(s: Support, c: LECpts, w: WindowBelief | None, e_dy0, e_v):
+    """One slice on the window: ``(new window belief, P(LE | evidence up to t))``.
+
+    ``w`` None starts from the uniform prior (the first slice).
+    """
+    d_at, v_at = _window_at(s, c, e_dy0, e_v)
+    lik = _window_likelihood(s, c, d_at, v_at, e_dy0, e_v)
+    if w is None:
+        prior = jnp.ones_like(lik)
+    else:
+        move = jax.lax.dynamic_slice(c.dy0_move, (w.v_at, w.dy0_at, d_at),
+                                     (s.v_size, s.dy0_size, s.dy0_size))
+        walk = jax.lax.dynamic_slice(c.v_walk, (w.v_at, v_at), (s.v_size, s.v_size))
+        prior = jnp.einsum("jik,ij->kj", move, w.belief) @ walk
+    post = prior * lik
+    post = post / jnp.sum(post)
+    le = jax.lax.dynamic_slice(c.le, (d_at, v_at), (s.dy0_size, s.v_size))
+    return WindowBelief(post, d_at, v_at), jnp.sum(post * le)
+
+
+def window_sequence(s: Support, c: LECpts, e_dy0, e_v):
+    """:func:`filter_sequence` on the moving window: P(LE) per slice."""
+    e_dy0, e_v = jnp.asarray(e_dy0), jnp.asarray(e_v)
+    w0, p0 = window_step(s, c, None, e_dy0[0], e_v[0])
+
+    def body(w, xs):
+        w, p = window_step(s, c, w, *xs)
+        return w, p
+
+    _, p = jax.lax.scan(body, w0, (e_dy0[1:], e_v[1:]))
+    return jnp.concatenate([p0[None], p])
