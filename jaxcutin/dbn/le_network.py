@@ -231,9 +231,9 @@ class WindowBelief(NamedTuple):
 
 def _window_at(s: Support, c: LECpts, e_dy0, e_v):
     n_d, n_v = c.le.shape
-    d_at = jnp.minimum(jnp.asarray(s.dy0_lo)[e_dy0], n_d - s.dy0_size)
-    v_at = jnp.minimum(jnp.asarray(s.v_lo)[e_v], n_v - s.v_size)
-    return d_at, v_at
+    d_at = jnp.minimum(jnp.asarray(s.dy0_lo, jnp.int32)[e_dy0], n_d - s.dy0_size)
+    v_at = jnp.minimum(jnp.asarray(s.v_lo, jnp.int32)[e_v], n_v - s.v_size)
+    return d_at.astype(jnp.int32), v_at.astype(jnp.int32)
 
 
 def _window_likelihood(s: Support, c: LECpts, d_at, v_at, e_dy0, e_v):
