@@ -378,7 +378,13 @@ def simulate_case(model_name: str, max_lead: int, trace: bool, protocol: str, pa
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _run(model_name: str, max_lead: int, trace: bool, protocol: str, params, cases: CutInCases):
-    return jax.vmap(partial(simulate_case, model_name, max_lead, trace, protocol))(params, cases)
+    one = partial(simulate_case, model_name, max_lead, trace, protocol)
+    chunk = model_registry.get(model_name).batch_chunk
+    n = jax.tree.leaves(cases)[0].shape[0]
+    if chunk and n > chunk:
+        # cases in chunks that stay in cache (models with a large state, the DBN)
+        return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=chunk)
+    return jax.vmap(one)(params, cases)
 
 
 def broadcast_params(params, n: int, dtype=np.float64):

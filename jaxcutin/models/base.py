@@ -74,6 +74,7 @@ class SafetyModel(NamedTuple):
     # where JRC-FSM defines no such comparison for the model.
     lane_check: Callable[[Any, Any, Obs], tuple[Check, Any]] | None = None
     initial_gap_m: Callable[[Any, Any], Any] | None = None
+    batch_chunk: int = 0  # > 0: simulate the cases in chunks of this size (large states)
 
 
 def overlap(o: Obs):
