@@ -17,7 +17,8 @@ Per step (10 Hz):
 * ``Safe_lat``: lateral clearance ``|y_ego - y_cut| - w/2 - w/2 > 0``;
   ``Safe``: ``|gap_long / (v_ego - v_cut)| > critical_ttc`` (CC_human_driver's);
 * decision: unsafe when the ego is behind, lateral danger holds (no lateral
-  clearance, or ``P(LE) >= threshold``) and not Safe; the reaction is
+  clearance, or ``P(LE) >= threshold`` while the trajectory prediction does not
+  put the ego ahead at the time to boundary) and not Safe; the reaction is
   CC_human_driver's;
 * the ``jrc`` protocol ends a case, as CC_human_driver's ends, at the first
   step with lateral danger and Safe.
@@ -83,11 +84,20 @@ def _filter(p: DBNParams, s: DBNState, o: Obs):
     return w, jnp.where(s.started, p_later, p_first)
 
 
+def predicted_ahead(p: DBNParams, o: Obs):
+    """The paper's trajectory prediction: at the time to boundary ``ttb = dy0 / -V_y``,
+    is the ego ahead of the cut-in car (``x_ego + v_ego ttb > x_cut + v_cut ttb``)?"""
+    dy0 = (o.cut_y_m - o.cut_width_m / 2) - p.lane_half_width_m
+    moving_in = (o.cut_vy_mps < 0) & (dy0 > 0)
+    ttb = jnp.where(moving_in, dy0 / jnp.where(moving_in, -o.cut_vy_mps, 1.0), 0.0)
+    return moving_in & (o.ego_x_m + o.ego_v_mps * ttb > o.cut_x_m + o.cut_vx_mps * ttb)
+
+
 def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
     w, p_le = _filter(p, s, o)
     gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
     safe_long = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.critical_ttc_s
-    lateral_danger = (lat_gap_m(o) <= 0) | (p_le >= p.threshold)
+    lateral_danger = (lat_gap_m(o) <= 0) | ((p_le >= p.threshold) & ~predicted_ahead(p, o))
     behind = ~ego_ahead(o)
     zero = jnp.zeros_like(o.ego_v_mps)
     chk = Check(safe=~(behind & lateral_danger & ~safe_long),
