@@ -76,7 +76,6 @@ def case_frame(speed_range: str = "all", cases: pd.DataFrame | None = None) -> p
         frame = sc.validate_cases(cases).reset_index(drop=True)
         frame.insert(0, "speed_range", "custom")
         return frame
-    sc.speed_ranges(speed_range)
     return pd.concat([sc.grid_frame(r) for r in sc.speed_ranges(speed_range)], ignore_index=True)
 
 

@@ -235,8 +235,3 @@ def make_cases(df: pd.DataFrame | Mapping[str, np.ndarray], dtype=np.float64) ->
         follow_accel_mps2=full(FOLLOW_ACCEL_MPS2),
         one=full(1.0),
     )
-
-
-def n_steps(lead_len: int) -> int:
-    """Loop steps of the reference for a lead-in of ``lead_len`` samples."""
-    return HORIZON_SAMPLES + int(lead_len)

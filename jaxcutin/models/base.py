@@ -106,11 +106,6 @@ def ego_ahead(o: Obs):
     return o.ego_x_m > o.cut_x_m
 
 
-def safe_check(safe, o: Obs, stop=False) -> Check:
-    zero = jnp.zeros_like(o.ego_v_mps)
-    return Check(safe=safe, stop=jnp.asarray(stop) & jnp.ones_like(safe), cfs=zero, pfs=zero)
-
-
 def brake_init(rt_s) -> BrakeState:
     return BrakeState(decel_mps2=jnp.zeros_like(rt_s), rt_left_s=rt_s)
 
