@@ -306,7 +306,7 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
         model_decel_mps2=getattr(state_next, "decel_mps2", jnp.zeros_like(v)),
         safe=chk.safe, safe_after=~new.was_unsafe, crash_after=new.crash, ttc_s=ttc,
         gap_long_m=(cut_x - carry.ego_x_m) - c.length_m / 2 - c.length_m / 2,
-        gap_lat_m=jnp.abs(ego_y - cut_y) - c.width_m / 2 - c.width_m / 2,
+        gap_lat_m=model_base.lat_gap_m(o),
         cfs=chk.cfs, pfs=chk.pfs,
     )
     return new, row

@@ -30,8 +30,6 @@ import pandas as pd
 import jaxcutin
 from jaxcutin import api, lane, scenario, simulate
 
-BASELINES = ["FSM", "RSS", "CC_human_driver", "Reg157"]
-
 
 def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype):
     """``(runner, scan steps)`` for one model."""
