@@ -46,7 +46,7 @@ def scenario_models(scenario: str, models) -> list[str]:
     """Model names for a scenario; ``None`` gives its defaults, ``'all'`` every model it has."""
     check_scenario(scenario)
     if scenario == "cut_in":
-        return model_registry.resolve(list(BASELINES) if models is None else models)
+        return model_registry.resolve("all" if models is None else models)
     if models is None or models == "all" or models == ["all"]:
         return [n for n, m in model_registry.REGISTRY.items() if m.lane_check is not None]
     return lane.models_for(model_registry.resolve(models))
@@ -67,6 +67,8 @@ def _check_params(names: list[str], params: Mapping | None) -> dict:
             raise TypeError(
                 f"params[{name!r}] must be a {model.params_cls.__name__}, got {type(p).__name__}"
             )
+        if model.validate is not None:
+            model.validate(p)
     return {n: params.get(n, model_registry.get(n).params_cls()) for n in names}
 
 
@@ -114,7 +116,7 @@ def sweep(
     scenario: ``"cut_in"``, ``"cut_out"`` or ``"car_following"``.
     speed_range: cut-in only: ``"low"``, ``"high"`` or ``"all"`` (both grids, 29,970 cases).
     models: names from :data:`jaxcutin.models.REGISTRY`, a comma-separated string, or
-        ``"all"``; default: the four baselines for cut-in, FSM, CC_human_driver and RSS
+        ``"all"``; default: all five for cut-in, FSM, CC_human_driver and RSS
         for the lane scenarios (the models JRC-FSM compares there).
     cases: instead of a grid, a frame of cases: for cut-in columns ``ego_kmh, cut_in_kmh,
         long_dist, lat_vel`` (any values in :data:`jaxcutin.scenario.RANGES`;
@@ -196,11 +198,14 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
     for the same cases. Memory grows with cases x steps, so keep ``cases`` small.
     """
     model_registry.get(model)
+    params = _check_params([model], {model: params} if params is not None else None)[model]
     np_dtype = check_dtype(dtype)
     frame = sc.validate_cases(cases).reset_index(drop=True)
     leaves = sc.make_cases(frame, dtype=np_dtype)
     out, rows = simulate.run(model, leaves, params, trace=True, protocol=protocol)
-    rows = {k: np.asarray(v) for k, v in rows._asdict().items()}
+    rows = rows._asdict()
+    explained = rows.pop("model")
+    rows = {k: np.asarray(v) for k, v in {**rows, **explained}.items()}
     n, n_steps = rows["valid"].shape
     steps = np.tile(np.arange(n_steps), n)
     df = pd.DataFrame({

@@ -40,9 +40,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="cut_in grid: low (15,930 cases), high (14,040) or all")
     s.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' "
-                        f"({', '.join(model_registry.REGISTRY)}); default: "
-                        "FSM,RSS,CC_human_driver,Reg157 for cut_in, FSM,CC_human_driver,RSS "
-                        "for cut_out and car_following")
+                        f"({', '.join(model_registry.REGISTRY)}); default: all five for "
+                        "cut_in, FSM,CC_human_driver,RSS for cut_out and car_following")
+    s.add_argument("--dbn-params", help="JSON file of DBN parameters (threshold, s_v, m_v, s_o, "
+                                        "m_o; optional: the other DBNParams fields, cc)")
     s.add_argument("--cases", help="CSV of cases instead of a grid; writes "
                                    "OUT/cases_results.csv. Columns: cut_in: ego_kmh, cut_in_kmh,"
                                    " long_dist, lat_vel; cut_out: velocity, front_distance, "
@@ -72,6 +73,7 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--max-deceleration", type=float,
                    help="car_following: the leader's deceleration, g")
     o.add_argument("--protocol", default="jrc", help="cut_in: jrc (default) or full")
+    o.add_argument("--dbn-params", help="--model DBN: JSON file of its parameters")
     o.add_argument("--out", help="write the per-step trace to this CSV file")
     o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     return p
@@ -101,6 +103,18 @@ def _print_table(results: pd.DataFrame) -> None:
     print(table.to_string())
 
 
+def _dbn_params(path: str | None, names: list[str]) -> dict:
+    """``{"DBN": params}`` from a ``--dbn-params`` file (checked), or ``{}``."""
+    if path is None:
+        return {}
+    if "DBN" not in names:
+        raise ValueError(f"--dbn-params is for the DBN, which is not among the models "
+                         f"({', '.join(names)})")
+    from .models import dbn
+
+    return {"DBN": dbn.load_params(path)}
+
+
 def cmd_sweep(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     try:
@@ -119,6 +133,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
             raw = _read_cases(a.cases)
             cases = (sc.validate_cases(raw) if a.scenario == "cut_in"
                      else lane.validate_cases(a.scenario, raw))
+        params = _dbn_params(a.dbn_params, names)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
@@ -128,7 +143,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
     results = sw.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
-        dtype=a.dtype, progress=_err, protocol=a.protocol,
+        dtype=a.dtype, progress=_err, protocol=a.protocol, params=params,
     )
     timing = results.attrs["timing"]
     if cases is not None:
@@ -203,11 +218,15 @@ def cmd_one_case(a: argparse.Namespace) -> int:
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
         raise UsageError(_flag_message(str(e), a.scenario)) from None
+    try:
+        params = _dbn_params(a.dbn_params, [a.model]).get(a.model)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
     if a.scenario != "cut_in":
         return _lane_one_case(a, values, out)
     df, outcome = sw.trace(a.model, a.ego_speed, a.cut_in_speed, a.front_distance,
-                           a.lateral_speed, dtype=a.dtype, protocol=a.protocol)
+                           a.lateral_speed, params=params, dtype=a.dtype, protocol=a.protocol)
     print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
           f"gap {a.front_distance:g} m, lateral {a.lateral_speed:g} m/s")
     crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"
@@ -219,8 +238,31 @@ def cmd_one_case(a: argparse.Namespace) -> int:
           f"peak jerk: {outcome['peak_jerk_mps3']:.2f} m/s^3")
     if a.model == "FSM":
         print(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
+    if a.model == "DBN":
+        _explain_dbn(df, params)
     print(f"steps run: {int(df['active'].sum())} of {len(df) - 1}")
     return _write_trace(df, out)
+
+
+def _explain_dbn(df: pd.DataFrame, params) -> None:
+    """Why the DBN braked when it did: its nodes at the first unsafe step."""
+    from .models import dbn
+
+    threshold = (params or dbn.DBNParams()).threshold
+    run = df[df["active"]]
+    le_on = run[run["p_le"] >= threshold]
+    print("P(LE) first >= threshold {:g}: {}".format(
+        threshold, "never" if le_on.empty else f"t = {le_on['time_s'].iloc[0]:.1f} s "
+        f"(P(LE) = {le_on['p_le'].iloc[0]:.3f})"))
+    unsafe = run[~run["safe"]]
+    if unsafe.empty:
+        return
+    r = unsafe.iloc[0]
+    why = "no lateral clearance (Safe_lat false)" if not r["safe_lat"] else (
+        f"P(LE) = {r['p_le']:.3f} >= {threshold:g} and the ego not predicted ahead")
+    print(f"first unsafe at t = {r['time_s']:.1f} s: {why}, TTC not above the critical "
+          "(Safe false); trace columns p_le, safe_lat, safe_long, predicted_ahead, "
+          "lateral_danger, safe")
 
 
 def _lane_one_case(a: argparse.Namespace, values: dict, out) -> int:

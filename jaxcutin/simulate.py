@@ -104,6 +104,7 @@ class TraceRow(NamedTuple):
     gap_lat_m: Any
     cfs: Any
     pfs: Any
+    model: dict  # the model's own named values (``SafetyModel.explain``; empty for most)
 
 
 def compute_once(tree, one):
@@ -300,14 +301,16 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
         first_unsafe_s=jnp.where(unsafe_now & ~carry.was_unsafe, t_s, carry.first_unsafe_s),
         steps=carry.steps + active.astype(carry.steps.dtype),
     )
+    explained = dict(model.explain(state_next)) if model.explain else {}
     row = TraceRow(
         valid=valid, active=active, ego_x_m=carry.ego_x_m, ego_v_mps=v, cut_x_m=cut_x,
         cut_y_m=cut_y, cut_vy_mps=cut_vy, ego_v_next_mps=new.ego_v_mps, decel_mps2=decel,
-        model_decel_mps2=getattr(state_next, "decel_mps2", jnp.zeros_like(v)),
+        model_decel_mps2=explained.pop("model_decel_mps2",
+                                       getattr(state_next, "decel_mps2", jnp.zeros_like(v))),
         safe=chk.safe, safe_after=~new.was_unsafe, crash_after=new.crash, ttc_s=ttc,
         gap_long_m=(cut_x - carry.ego_x_m) - c.length_m / 2 - c.length_m / 2,
         gap_lat_m=model_base.lat_gap_m(o),
-        cfs=chk.cfs, pfs=chk.pfs,
+        cfs=chk.cfs, pfs=chk.pfs, model=explained,
     )
     return new, row
 

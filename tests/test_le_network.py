@@ -148,6 +148,7 @@ def test_moving_window_filter_equals_dense_filter(seed):
     e_v = rng.integers(0, len(grid.v_mess), n)
     _, dense = le.filter_sequence(c, e_dy0, e_v)
     window = le.window_sequence(s, c, e_dy0, e_v)
+    assert np.isfinite(np.asarray(dense)).all()  # impossible jumps restart the filter
     np.testing.assert_allclose(np.asarray(window), np.asarray(dense), rtol=0, atol=1e-12)
     # a cut-in-like trajectory: the car crosses the boundary at 1 m/s
     y = 0.8 - np.arange(n) * 0.1
@@ -156,3 +157,37 @@ def test_moving_window_filter_equals_dense_filter(seed):
     _, dense = le.filter_sequence(c, e_dy0, e_v)
     np.testing.assert_allclose(np.asarray(le.window_sequence(s, c, e_dy0, e_v)),
                                np.asarray(dense), rtol=0, atol=1e-12)
+
+
+def test_sigmoid_factors_and_window_le_equal_the_table():
+    """The DBN's per-case factors give the same P(LE) as the CPD table."""
+    grid = le.LEGrid()
+    p = le.LEParams(s_v=0.08, m_v=7.0, s_o=2.5, m_o=6.0)
+    c = le.cpts(p, grid)
+    s = le.support(jax.tree.map(np.asarray, c))
+    rng = np.random.default_rng(4)
+    e_dy0 = rng.integers(0, len(grid.dy0_mess), 40)
+    e_v = rng.integers(0, len(grid.v_mess), 40)
+    by_table = le.window_sequence(s, c, e_dy0, e_v)
+    by_factors = le.window_sequence(s, c, e_dy0, e_v, le.sigmoid_factors(p, grid))
+    np.testing.assert_allclose(np.asarray(by_factors), np.asarray(by_table), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("k", [1, 5, 15])
+def test_sliding_filter_equals_dense_filter_on_the_last_k_slices(k):
+    """The paper's K-slice network: P(LE) from the last K readings only, from the prior."""
+    grid = le.LEGrid()
+    c = le.cpts(le.LEParams(), grid)
+    s = le.support(jax.tree.map(np.asarray, c))
+    rng = np.random.default_rng(k)
+    n = 30
+    e_dy0 = rng.integers(0, len(grid.dy0_mess), n)
+    e_v = rng.integers(0, len(grid.v_mess), n)
+    pad = np.zeros(k, np.int64)
+    for t in range(n):
+        lo = max(0, t + 1 - k)
+        want = le.filter_sequence(c, e_dy0[lo:t + 1], e_v[lo:t + 1])[1][-1]
+        last_d = np.concatenate([pad, e_dy0[:t + 1]])[-k:]
+        last_v = np.concatenate([pad, e_v[:t + 1]])[-k:]
+        got = le.sliding_filter(s, c, last_d, last_v, t + 1)
+        assert float(got) == pytest.approx(float(want), abs=1e-12)

@@ -175,7 +175,7 @@ def test_trace_last_state_equals_sweep(model):
 
 
 def test_registry():
-    assert list(models.REGISTRY) == ["FSM", "CC_human_driver", "RSS", "Reg157"]
+    assert list(models.REGISTRY) == ["FSM", "CC_human_driver", "RSS", "Reg157", "DBN"]
     assert models.resolve("all") == list(models.REGISTRY)
     assert models.resolve("RSS, FSM") == ["RSS", "FSM"]
     with pytest.raises(ValueError, match="unknown model 'DBNx'"):

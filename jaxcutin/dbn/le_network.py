@@ -1,8 +1,7 @@
 """The DBN's lateral-evidence (LE) network and its exact forward filter.
 
-Groundwork for the DBN model (issue "The DBN safety model"): the network and
-the filter are complete and tested against independent oracles; the DBN's
-decision, its place in the simulator and its calibration are not built yet.
+The network and its filters, tested against independent oracles (brute force,
+pgmpy); the DBN safety model that uses them is :mod:`jaxcutin.models.dbn`.
 
 The network, per 0.1 s time slice (the paper's table "LE Nodes and State
 Discretization"; the paper built it in HUGIN and published no network file):
@@ -31,8 +30,10 @@ Choices the paper leaves open, and why:
   noise times dt), truncated like the measurements;
 * ``A_lat``: the table lists its nodes but not their links; with the
   simulator's exact lateral speed as evidence it adds no information about LE,
-  so it is not part of the hidden state (an open item for the DBN issue);
-* the prior of the first slice is uniform.
+  so it is not part of the hidden state;
+* the prior of the first slice is uniform; readings the network cannot explain
+  (zero posterior mass: a lateral speed beyond the V grid moves the car further
+  per slice than any state allows) restart the filter from the uniform prior.
 
 The filter is exact for this network: ``belief_t ∝ L_t ⊙ T(belief_{t-1})``, with
 the transition applied per V column (a shift of the dy0 column) and then along V.
@@ -41,6 +42,7 @@ the transition applied per V column (a shift of the dy0 column) and then along V
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -84,13 +86,20 @@ class LEParams:
     v_process_sigma_mps: float = 0.05
 
 
+def sigmoid_factors(p, grid: LEGrid):
+    """``(P2 over the dy0 bins, P1 over the V bins)``: LE's CPD is ``min(P2 P1^T, 1)``.
+
+    The DBN keeps these two short vectors per case instead of a table per case.
+    """
+    p1 = p.s_v / (p.s_v + jnp.exp(p.m_v * jnp.asarray(grid.v)))
+    p2 = p.s_o / (p.s_o + jnp.exp(p.m_o * jnp.asarray(grid.dy0)))
+    return p2, p1
+
+
 def le_cpd(p: LEParams, grid: LEGrid):
     """``P(LE = true | dy0, V)`` on the grid, shape ``(n_dy0, n_v)``."""
-    dy0 = jnp.asarray(grid.dy0)[:, None]
-    v = jnp.asarray(grid.v)[None, :]
-    p1 = p.s_v / (p.s_v + jnp.exp(p.m_v * v))
-    p2 = p.s_o / (p.s_o + jnp.exp(p.m_o * dy0))
-    return jnp.minimum(p1 * p2, 1.0)
+    p2, p1 = sigmoid_factors(p, grid)
+    return jnp.minimum(p2[:, None] * p1[None, :], 1.0)
 
 
 def gaussian_cpt(centres, states, sigma, truncate: float):
@@ -167,11 +176,20 @@ def predict(c: LECpts, belief):
     return moved @ c.v_walk
 
 
+def _posterior(prior, lik):
+    """``prior * lik``, normalised. Readings the network cannot explain from the prior
+    (a car faster than the V grid's end, say, moves further than any state allows) give
+    a zero product: the filter then restarts from the uniform prior (the likelihood)."""
+    post = prior * lik
+    total = jnp.sum(post)
+    post = jnp.where(total > 0, post, lik)
+    return post / jnp.where(total > 0, total, jnp.sum(lik))
+
+
 def filter_step(c: LECpts, belief, e_dy0, e_v, first=False):
     """``(belief_t, P(LE | evidence up to t))``; ``first`` starts from the uniform prior."""
     prior = jnp.where(first, jnp.full_like(belief, 1.0 / belief.size), predict(c, belief))
-    post = prior * likelihood(c, e_dy0, e_v)
-    post = post / jnp.sum(post)
+    post = _posterior(prior, likelihood(c, e_dy0, e_v))
     return post, jnp.sum(post * c.le)
 
 
@@ -242,11 +260,20 @@ def _window_likelihood(s: Support, c: LECpts, d_at, v_at, e_dy0, e_v):
     return ld[:, None] * lv[None, :]
 
 
-def window_step(s: Support, c: LECpts, w: WindowBelief | None, e_dy0, e_v):
+def window_step(s: Support, c: LECpts, w: WindowBelief | None, e_dy0, e_v, factors=None):
     """One slice on the window: ``(new window belief, P(LE | evidence up to t))``.
 
-    ``w`` None starts from the uniform prior (the first slice).
+    ``w`` None starts from the uniform prior (the first slice). With ``factors``
+    (:func:`sigmoid_factors`, traced or not) LE's CPD comes from them instead of
+    ``c.le``: the DBN's sigmoid constants stay differentiable per case.
     """
+    return window_update(s, c, w, w is not None, e_dy0, e_v, factors)
+
+
+def window_update(s: Support, c: LECpts, w: WindowBelief | None, started, e_dy0, e_v,
+                  factors=None):
+    """:func:`window_step` from ``w`` where ``started`` (may be traced), else from the
+    uniform prior."""
     d_at, v_at = _window_at(s, c, e_dy0, e_v)
     lik = _window_likelihood(s, c, d_at, v_at, e_dy0, e_v)
     if w is None:
@@ -256,19 +283,50 @@ def window_step(s: Support, c: LECpts, w: WindowBelief | None, e_dy0, e_v):
                                      (s.v_size, s.dy0_size, s.dy0_size))
         walk = jax.lax.dynamic_slice(c.v_walk, (w.v_at, v_at), (s.v_size, s.v_size))
         prior = jnp.einsum("jik,ij->kj", move, w.belief) @ walk
-    post = prior * lik
-    post = post / jnp.sum(post)
-    le = jax.lax.dynamic_slice(c.le, (d_at, v_at), (s.dy0_size, s.v_size))
-    return WindowBelief(post, d_at, v_at), jnp.sum(post * le)
+        prior = jnp.where(started, prior, 1.0)
+    return WindowBelief(_posterior(prior, lik), d_at, v_at), window_le(
+        s, c, d_at, v_at, _posterior(prior, lik), factors)
 
 
-def window_sequence(s: Support, c: LECpts, e_dy0, e_v):
+def window_le(s: Support, c: LECpts, d_at, v_at, post, factors=None):
+    """``P(LE)`` of a window posterior."""
+    if factors is None:
+        le = jax.lax.dynamic_slice(c.le, (d_at, v_at), (s.dy0_size, s.v_size))
+    else:
+        p2 = jax.lax.dynamic_slice(factors[0], (d_at,), (s.dy0_size,))
+        p1 = jax.lax.dynamic_slice(factors[1], (v_at,), (s.v_size,))
+        le = jnp.minimum(p2[:, None] * p1[None, :], 1.0)
+    return jnp.sum(post * le)
+
+
+def window_start(s: Support, dtype) -> WindowBelief:
+    """A placeholder window (before the first slice): zeros at the grid's start."""
+    return WindowBelief(jnp.zeros((s.dy0_size, s.v_size), dtype), jnp.int32(0), jnp.int32(0))
+
+
+def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=None):
+    """P(LE) from only the last ``K`` slices (the paper's 15-slice DBN): the window filter
+    re-run from the uniform prior over ``e_*_last`` (arrays ``(K,)``, oldest first), of
+    which the last ``min(n_seen, K)`` are real readings."""
+    k = e_dy0_last.shape[0]
+    n_seen = jnp.minimum(n_seen, k)
+    w, p = window_start(s, c.dy0_mess.dtype), jnp.zeros((), c.dy0_mess.dtype)
+    for j in range(k):  # K is small and static: unrolled
+        real = j >= k - n_seen
+        w_new, p_new = window_update(s, c, w, j > k - n_seen, e_dy0_last[j], e_v_last[j],
+                                     factors)
+        w = jax.tree.map(partial(jnp.where, real), w_new, w)
+        p = jnp.where(real, p_new, p)
+    return p
+
+
+def window_sequence(s: Support, c: LECpts, e_dy0, e_v, factors=None):
     """:func:`filter_sequence` on the moving window: P(LE) per slice."""
     e_dy0, e_v = jnp.asarray(e_dy0), jnp.asarray(e_v)
-    w0, p0 = window_step(s, c, None, e_dy0[0], e_v[0])
+    w0, p0 = window_step(s, c, None, e_dy0[0], e_v[0], factors)
 
     def body(w, xs):
-        w, p = window_step(s, c, w, *xs)
+        w, p = window_step(s, c, w, *xs, factors)
         return w, p
 
     _, p = jax.lax.scan(body, w0, (e_dy0[1:], e_v[1:]))

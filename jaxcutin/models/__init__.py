@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from . import cc_human_driver, fsm, reg157, rss
+from . import cc_human_driver, dbn, fsm, reg157, rss
 from .base import BrakeState, Check, Obs, SafetyModel
 
 REGISTRY: dict[str, SafetyModel] = {}
@@ -16,7 +16,7 @@ def register(model: SafetyModel) -> SafetyModel:
     return model
 
 
-for _m in (fsm.MODEL, cc_human_driver.MODEL, rss.MODEL, reg157.MODEL):
+for _m in (fsm.MODEL, cc_human_driver.MODEL, rss.MODEL, reg157.MODEL, dbn.MODEL):
     register(_m)
 
 

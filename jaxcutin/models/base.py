@@ -75,6 +75,10 @@ class SafetyModel(NamedTuple):
     lane_check: Callable[[Any, Any, Obs], tuple[Check, Any]] | None = None
     initial_gap_m: Callable[[Any, Any], Any] | None = None
     batch_chunk: int = 0  # > 0: simulate the cases in chunks of this size (large states)
+    # named per-step values for traces (one-case): ``explain(state) -> {column: value}``
+    explain: Callable[[Any], dict] | None = None
+    # parameters from users: ``validate(params)`` returns them or raises ValueError
+    validate: Callable[[Any], Any] | None = None
 
 
 def overlap(o: Obs):

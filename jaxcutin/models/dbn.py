@@ -1,35 +1,41 @@
-"""DBN (work in progress): CC_human_driver's check enhanced by lateral evidence.
+"""DBN: CC_human_driver's check enhanced by lateral evidence of a lane change.
 
-Status: a first, uncalibrated version for the DBN issue. It is NOT in the model
-registry (so ``--models all`` and the tests do not run it); ``sweeps/dbn_experiment.py``
-registers it for one run and prints what it measures. Missing before it can
-join the registry: a threshold fitted outside the evaluation grids, agreement
-with the paper's rows, the speed target, ``--dbn-params``, the one-case
-explanation columns.
-
-Per step (10 Hz):
+After the paper (shared/paper/dbn-cut-in-paper.tex), which built the network in
+HUGIN and published no network file; every choice it left open is stated here
+and in the README. Per step (10 Hz):
 
 * evidence: ``dy0`` = the cut-in car's near edge to the ego lane's boundary,
-  ``y_cut - w_cut / 2 - lane_half_width`` (positive outside the lane), and its
-  lateral speed; both discretised to the measured nodes' bins;
-* ``P(LE | evidence up to t)``: the exact moving-window forward filter of
-  :mod:`jaxcutin.dbn.le_network` (its belief is the model's state);
-* ``Safe_lat``: lateral clearance ``|y_ego - y_cut| - w/2 - w/2 > 0``;
-  ``Safe``: ``|gap_long / (v_ego - v_cut)| > critical_ttc`` (CC_human_driver's);
-* decision: unsafe when the ego is behind, lateral danger holds (no lateral
-  clearance, or ``P(LE) >= threshold`` while the trajectory prediction does not
-  put the ego ahead at the time to boundary) and not Safe; the reaction is
-  CC_human_driver's;
-* the ``jrc`` protocol ends a case, as CC_human_driver's ends, at the first
-  step with lateral danger and Safe.
+  ``y_cut - w_cut / 2 - lane_half_width`` (positive outside the ego lane), and
+  its lateral speed ``V``; each read into its measured node's nearest bin;
+* ``P(LE | evidence so far)``: the exact forward filter of the LE network
+  (:mod:`jaxcutin.dbn.le_network`) on a moving window of its hidden (dy0, V)
+  grid; the window's belief is part of the model state. ``slices = K > 0``
+  filters only the last K slices instead (the paper's network has 15; K times
+  the cost);
+* ``Safe_lat`` (deterministic): lateral clearance
+  ``|y_ego - y_cut| - w_ego / 2 - w_cut / 2 > 0``;
+* ``Safe`` (deterministic): ``|gap_long / (v_ego - v_cut)| > critical_ttc``, with
+  CC_human_driver's gap and critical TTC (2 s);
+* prediction: the time to boundary ``ttb = gap_lat / -V`` until the cut-in car
+  reaches the ego's side (its lateral clearance rather than ``dy0``: the lane
+  boundary lies 0.8 m before the ego's side, and the ego may pass the car in
+  that time), and whether the ego is then ahead, centre to centre:
+  ``x_ego + v_ego ttb > x_cut + v_cut ttb``;
+* decision: lateral danger = ``not Safe_lat`` or (``P(LE) >= threshold`` and the
+  prediction does not put the ego ahead); unsafe = the ego is behind, lateral
+  danger and ``not Safe``. The reaction is CC_human_driver's;
+* end of a case (``--protocol jrc``), as CC_human_driver's ends: the first step
+  with the ego behind, lateral danger and Safe.
 
-The LE network's tables are built once from :class:`LEParams` defaults
-(module constants); per-case or traced LE parameters are future work.
+The sigmoid constants, the threshold and the lane width are per-case pytree
+leaves (differentiable); the noise levels and ``slices`` fix the filter's tables
+and window, so they are static fields (a change compiles anew).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -38,71 +44,126 @@ import numpy as np
 
 from ..dbn import le_network as le
 from . import cc_human_driver as cc
-from .base import BrakeState, Check, Obs, SafetyModel, ego_ahead, lat_gap_m
+from .base import Check, Obs, SafetyModel, ego_ahead, lat_gap_m
 
 GRID = le.LEGrid()
-CPTS = le.cpts(le.LEParams(), GRID)
-SUPPORT = le.support(jax.tree.map(np.asarray, CPTS))
+
+
+def _static(default):
+    return dataclasses.field(default=default, metadata={"static": True})
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class DBNParams:
-    threshold: float = 0.02  # P(LE) at or above which the lateral danger holds (not fitted yet)
-    critical_ttc_s: float = 2.0
-    lane_half_width_m: float = 1.75
+    # P(LE) at or above which the lateral danger holds: fitted outside the evaluation
+    # grids, on the paper's calibration scenario (jaxcutin.dbn.calibrate; README)
+    threshold: float = 0.063
+    s_v: float = 0.062  # the paper's sigmoid constants
+    m_v: float = 8.945
+    s_o: float = 3.386
+    m_o: float = 7.313
+    lane_half_width_m: float = 1.75  # the ego lane: 3.5 m wide, centred on the ego
     cc: cc.CCParams = dataclasses.field(default_factory=cc.CCParams)
+    # static: they fix the network's tables and the filter's window
+    dy0_sigma_m: float = _static(0.025)
+    v_sigma_mps: float = _static(0.025)
+    v_process_sigma_mps: float = _static(0.05)
+    slices: int = _static(0)  # 0: all evidence so far; K > 0: only the last K slices
+
+    def le_params(self) -> le.LEParams:
+        return le.LEParams(self.s_v, self.m_v, self.s_o, self.m_o, self.dy0_sigma_m,
+                           self.v_sigma_mps, self.v_process_sigma_mps)
+
+
+@functools.lru_cache(maxsize=16)
+def tables(dy0_sigma_m: float, v_sigma_mps: float, v_process_sigma_mps: float):
+    """The network's measurement and transition tables (constants) and the window."""
+    with jax.ensure_compile_time_eval():  # constants, even when first asked for under jit
+        c = jax.tree.map(np.asarray, le.cpts(
+            le.LEParams(dy0_sigma_m=dy0_sigma_m, v_sigma_mps=v_sigma_mps,
+                        v_process_sigma_mps=v_process_sigma_mps), GRID))
+        return jax.tree.map(jnp.asarray, c), le.support(c)
+
+
+def _tables(p: DBNParams):
+    return tables(float(p.dy0_sigma_m), float(p.v_sigma_mps), float(p.v_process_sigma_mps))
 
 
 class DBNState(NamedTuple):
-    brake: BrakeState
-    belief: Any  # the LE filter's window (dy0 x V)
+    brake: Any  # CC_human_driver's reaction state
+    le_factors: Any  # (P2 over dy0 bins, P1 over V bins): LE's CPD for this case
+    belief: Any  # the filter's window over (dy0, V) (slices = 0)
     dy0_at: Any
     v_at: Any
-    started: Any  # whether the filter has had its first slice
-    p_le: Any  # P(LE | evidence up to this step)
+    seen: Any  # slices filtered so far
+    last_dy0: Any  # slices = K: the last K evidence indices, oldest first
+    last_v: Any
+    # what this step decided, for one-case explanations
+    p_le: Any
+    safe_lat: Any
+    safe_long: Any
+    predicted_ahead: Any
+    lateral_danger: Any
 
 
 def init(p: DBNParams) -> DBNState:
+    _, sup = _tables(p)
     like = jnp.asarray(p.threshold)
+    w = le.window_start(sup, like.dtype)
+    k = max(int(p.slices), 1)
+    false = jnp.array(False)
     return DBNState(
-        brake=cc.init(p.cc),
-        belief=jnp.zeros((SUPPORT.dy0_size, SUPPORT.v_size), like.dtype),
-        dy0_at=jnp.int32(0), v_at=jnp.int32(0), started=jnp.array(False),
-        p_le=jnp.zeros_like(like),
+        brake=cc.init(p.cc), le_factors=le.sigmoid_factors(p, GRID),
+        belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=jnp.int32(0),
+        last_dy0=jnp.zeros((k,), jnp.int32), last_v=jnp.zeros((k,), jnp.int32),
+        p_le=jnp.zeros_like(like), safe_lat=false, safe_long=false, predicted_ahead=false,
+        lateral_danger=false,
     )
 
 
-def _filter(p: DBNParams, s: DBNState, o: Obs):
-    dy0 = (o.cut_y_m - o.cut_width_m / 2) - p.lane_half_width_m
-    e_d = le.evidence_index(dy0, GRID.dy0_mess)
+def lane_offset_m(p: DBNParams, o: Obs):
+    """``dy0``: the cut-in car's near edge to the ego lane's boundary (> 0 outside)."""
+    return (o.cut_y_m - o.cut_width_m / 2) - p.lane_half_width_m
+
+
+def _filter(p: DBNParams, s: DBNState, o: Obs) -> DBNState:
+    c, sup = _tables(p)
+    e_d = le.evidence_index(lane_offset_m(p, o), GRID.dy0_mess)
     e_v = le.evidence_index(o.cut_vy_mps, GRID.v_mess)
-    first, p_first = le.window_step(SUPPORT, CPTS, None, e_d, e_v)
-    later, p_later = le.window_step(SUPPORT, CPTS, le.WindowBelief(s.belief, s.dy0_at, s.v_at),
-                                    e_d, e_v)
-    w = jax.tree.map(lambda a, b: jnp.where(s.started, a, b), later, first)
-    return w, jnp.where(s.started, p_later, p_first)
+    if p.slices:
+        last_d = jnp.concatenate([s.last_dy0[1:], e_d[None]])
+        last_v = jnp.concatenate([s.last_v[1:], e_v[None]])
+        p_le = le.sliding_filter(sup, c, last_d, last_v, s.seen + 1, s.le_factors)
+        return s._replace(seen=s.seen + 1, last_dy0=last_d, last_v=last_v, p_le=p_le)
+    w, p_le = le.window_update(sup, c, le.WindowBelief(s.belief, s.dy0_at, s.v_at),
+                               s.seen > 0, e_d, e_v, s.le_factors)
+    return s._replace(belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=s.seen + 1, p_le=p_le)
 
 
 def predicted_ahead(p: DBNParams, o: Obs):
-    """The paper's trajectory prediction: at the time to boundary ``ttb = dy0 / -V_y``,
-    is the ego ahead of the cut-in car (``x_ego + v_ego ttb > x_cut + v_cut ttb``)?"""
-    dy0 = (o.cut_y_m - o.cut_width_m / 2) - p.lane_half_width_m
-    moving_in = (o.cut_vy_mps < 0) & (dy0 > 0)
-    ttb = jnp.where(moving_in, dy0 / jnp.where(moving_in, -o.cut_vy_mps, 1.0), 0.0)
-    return moving_in & (o.ego_x_m + o.ego_v_mps * ttb > o.cut_x_m + o.cut_vx_mps * ttb)
+    """The trajectory prediction: with the cut-in car closing in laterally, is the ego
+    ahead of it (centre to centre) when it reaches the ego's side, after
+    ``ttb = gap_lat / -V``?"""
+    gap = lat_gap_m(o)
+    closing = (o.cut_vy_mps < 0) & (gap > 0)
+    ttb = jnp.where(closing, gap / jnp.where(closing, -o.cut_vy_mps, o.freq_hz), 0.0)
+    return closing & (o.ego_x_m + o.ego_v_mps * ttb > o.cut_x_m + o.cut_vx_mps * ttb)
 
 
 def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
-    w, p_le = _filter(p, s, o)
+    s = _filter(p, s, o)
     gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
-    safe_long = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.critical_ttc_s
-    lateral_danger = (lat_gap_m(o) <= 0) | ((p_le >= p.threshold) & ~predicted_ahead(p, o))
+    safe_long = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.cc.critical_ttc_s
+    safe_lat = lat_gap_m(o) > 0
+    ahead_then = predicted_ahead(p, o)
+    lateral_danger = ~safe_lat | ((s.p_le >= p.threshold) & ~ahead_then)
     behind = ~ego_ahead(o)
     zero = jnp.zeros_like(o.ego_v_mps)
     chk = Check(safe=~(behind & lateral_danger & ~safe_long),
                 stop=behind & lateral_danger & safe_long, cfs=zero, pfs=zero)
-    return chk, DBNState(s.brake, w.belief, w.dy0_at, w.v_at, jnp.array(True), p_le)
+    return chk, s._replace(safe_lat=safe_lat, safe_long=safe_long, predicted_ahead=ahead_then,
+                           lateral_danger=lateral_danger)
 
 
 def react(p: DBNParams, s: DBNState, o: Obs, c: Check) -> tuple[jax.Array, DBNState]:
@@ -110,6 +171,117 @@ def react(p: DBNParams, s: DBNState, o: Obs, c: Check) -> tuple[jax.Array, DBNSt
     return v, s._replace(brake=brake)
 
 
-# chunks of 1,024 cases keep the filter's tables in cache: 3.9 s instead of 6.1 s for
-# both grids (measured; the baselines get slower in chunks, so they run unchunked)
-MODEL = SafetyModel("DBN", DBNParams, init, check, react, stops_early=True, batch_chunk=1024)
+def explain(s: DBNState) -> dict:
+    """Per-step columns of ``one-case --model DBN``: why it braked when it did."""
+    return {"p_le": s.p_le, "safe_lat": s.safe_lat, "safe_long": s.safe_long,
+            "predicted_ahead": s.predicted_ahead, "lateral_danger": s.lateral_danger,
+            "model_decel_mps2": s.brake.decel_mps2}
+
+
+# ---- parameters from users: checked before anything compiles ---------------------------
+
+REQUIRED_KEYS = ("threshold", "s_v", "m_v", "s_o", "m_o")
+# field: (low, high, low inclusive, high inclusive)
+RANGES = {
+    "threshold": (0.0, 1.0, True, True),  # a probability
+    "s_v": (0.0, np.inf, False, False),  # s / (s + exp(.)) is a probability only for s > 0
+    "m_v": (-np.inf, np.inf, False, False),
+    "s_o": (0.0, np.inf, False, False),
+    "m_o": (-np.inf, np.inf, False, False),
+    "lane_half_width_m": (0.0, 5.0, False, True),
+    "dy0_sigma_m": (0.0, 1.0, False, True),  # noise levels: positive (wider: a larger window)
+    "v_sigma_mps": (0.0, 1.0, False, True),
+    "v_process_sigma_mps": (0.0, 1.0, False, True),
+    "slices": (0, 350, True, True),
+}
+CC_RANGES = {
+    "reaction_time_s": (0.0, 10.0, True, True),
+    "jerk_mps3": (0.0, np.inf, False, False),
+    "max_decel_mps2": (0.0, 20.0, False, True),
+    "release_decel_mps2": (0.0, 20.0, True, True),
+    "critical_ttc_s": (0.0, 60.0, False, True),
+}
+
+
+def _range_text(lo, hi, lo_in, hi_in) -> str:
+    def end(x):
+        return "inf" if np.isinf(x) else f"{x:g}"
+    return f"{'[' if lo_in else '('}{end(lo)}, {end(hi)}{']' if hi_in else ')'}"
+
+
+def _checked(where: str, key: str, value, bounds, integer: bool = False):
+    lo, hi, lo_in, hi_in = bounds
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where}{key} must be a number, got {type(value).__name__} {value!r}")
+    if integer and float(value) != int(value):
+        raise ValueError(f"{where}{key} must be a whole number, got {value!r}")
+    v = float(value)
+    ok = np.isfinite(v) and (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
+    if not ok:
+        raise ValueError(f"{where}{key} must be finite and in {_range_text(*bounds)}, "
+                         f"got {value!r}")
+    return int(value) if integer else v
+
+
+def validate(p: DBNParams, where: str = "DBN parameter ") -> DBNParams:
+    """``p`` if every field is a finite number in its range; else ValueError naming it."""
+    for key, bounds in RANGES.items():
+        _checked(where, key, getattr(p, key), bounds, integer=key == "slices")
+    for key, bounds in CC_RANGES.items():
+        _checked(where, f"cc.{key}", getattr(p.cc, key), bounds)
+    return p
+
+
+def params_from_dict(d, where: str = "DBN parameter ") -> DBNParams:
+    """:class:`DBNParams` from a mapping (a ``--dbn-params`` file): the keys
+    ``threshold, s_v, m_v, s_o, m_o`` are required, the other fields and ``cc`` (an
+    object of CC_human_driver's fields) optional; unknown keys are errors."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where.strip()}s must be a JSON object, got {type(d).__name__}")
+    missing = [k for k in REQUIRED_KEYS if k not in d]
+    if missing:
+        raise ValueError(f"{where}file is missing {', '.join(missing)} "
+                         f"(required: {', '.join(REQUIRED_KEYS)})")
+    unknown = sorted(set(d) - set(RANGES) - {"cc"})
+    if unknown:
+        raise ValueError(f"{where}file has unknown keys {unknown}; "
+                         f"allowed: {', '.join([*RANGES, 'cc'])}")
+    fields = {k: _checked(where, k, v, RANGES[k], integer=k == "slices")
+              for k, v in d.items() if k != "cc"}
+    if "cc" in d:
+        if not isinstance(d["cc"], dict):
+            raise ValueError(f"{where}cc must be an object of {', '.join(CC_RANGES)}")
+        bad = sorted(set(d["cc"]) - set(CC_RANGES))
+        if bad:
+            raise ValueError(f"{where}cc has unknown keys {bad}; allowed: {', '.join(CC_RANGES)}")
+        fields["cc"] = cc.CCParams(**{k: _checked(where, f"cc.{k}", v, CC_RANGES[k])
+                                      for k, v in d["cc"].items()})
+    return validate(DBNParams(**fields), where)
+
+
+def params_to_dict(p: DBNParams) -> dict:
+    """The mapping :func:`params_from_dict` reads (for JSON files)."""
+    return jax.tree.map(lambda v: v.item() if hasattr(v, "item") else v, dataclasses.asdict(p))
+
+
+def load_params(path) -> DBNParams:
+    """Read a ``--dbn-params`` JSON file (see :func:`params_from_dict`)."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ValueError(f"--dbn-params: cannot read {path}: {e.strerror}") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--dbn-params: {path} is not valid JSON: {e}") from None
+    return params_from_dict(d, where=f"--dbn-params {path}: ")
+
+
+# chunks of 1,024 cases keep the filter's window in cache (measured: 3.9 s instead of
+# 6.1 s for both grids; the baselines get slower in chunks, so they run unchunked)
+MODEL = SafetyModel("DBN", DBNParams, init, check, react, stops_early=True, batch_chunk=1024,
+                    explain=explain, validate=validate)
