@@ -1,10 +1,11 @@
 """Benchmark: compile time and steady-state run time of each model on the reference grids.
 
-    python sweeps/bench.py                 # both grids, four baselines, float64, 7 runs
+    python sweeps/bench.py                 # both grids, all five models, float64, 7 runs
     python sweeps/bench.py --dtype float32 --runs 5
     python sweeps/bench.py --cli           # also the whole CLI command: wall time, peak memory
     python sweeps/bench.py --agreement     # float32 against float64, case by case
     python sweeps/bench.py --scenario cut_out       # or car_following: its grid, its models
+    python sweeps/bench.py --models DBN --dbn-params p.json   # e.g. {"slices": 15, ...}
 
 Steady state is the median of ``--runs`` executions of the compiled scan (compile
 excluded). Case-steps count the scan's steps: every case runs the batch's full
@@ -31,11 +32,11 @@ import jaxcutin
 from jaxcutin import api, lane, scenario, simulate
 
 
-def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype):
+def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype, params=None):
     """``(runner, scan steps)`` for one model."""
     if scen == "cut_in":
         steps = simulate.HORIZON_SAMPLES + simulate.bucket_lead(cases.max_lead) + 1
-        return simulate.prepare(name, cases), steps
+        return simulate.prepare(name, cases, params), steps
     params = jaxcutin.models.get(name).params_cls()
     gaps = lane.initial_gaps(name, params, frame["velocity"].to_numpy() / 3.6)
     leaves = lane.make_cases(scen, frame, gaps, dtype)
@@ -43,7 +44,7 @@ def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype):
 
 
 def bench_models(models, dtype: str, runs: int, speed_range: str,
-                 scen: str = "cut_in") -> pd.DataFrame:
+                 scen: str = "cut_in", params: dict | None = None) -> pd.DataFrame:
     np_dtype = api.check_dtype(dtype)
     if scen == "cut_in":
         frame = api.case_frame(speed_range)
@@ -55,7 +56,7 @@ def bench_models(models, dtype: str, runs: int, speed_range: str,
     for name in models:
         simulate._COMPILED.clear()
         t0 = time.perf_counter()
-        execute, steps = _runner(scen, name, frame, cases, np_dtype)
+        execute, steps = _runner(scen, name, frame, cases, np_dtype, (params or {}).get(name))
         compile_s = time.perf_counter() - t0
         execute().crash.block_until_ready()  # warm-up
         times = []
@@ -66,7 +67,8 @@ def bench_models(models, dtype: str, runs: int, speed_range: str,
         med = float(np.median(times))
         rows.append({"model": name, "cases": n, "steps": steps, "compile_s": compile_s,
                      "run_s_median": med, "run_s_min": min(times),
-                     "cases_per_s": n / med, "case_steps_per_s": n * steps / med})
+                     "cases_per_s": n / med, "case_steps_per_s": n * steps / med,
+                     "ns_per_case_step": 1e9 * med / (n * steps)})
     df = pd.DataFrame(rows)
     steps = int(df["steps"].iloc[0])
     total = {"model": "ALL", "cases": int(df["cases"].sum()), "steps": steps,
@@ -74,6 +76,7 @@ def bench_models(models, dtype: str, runs: int, speed_range: str,
              "run_s_min": df["run_s_min"].sum()}
     total["cases_per_s"] = total["cases"] / total["run_s_median"]
     total["case_steps_per_s"] = total["cases"] * steps / total["run_s_median"]
+    total["ns_per_case_step"] = 1e9 / total["case_steps_per_s"]
     return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
 
 
@@ -121,6 +124,7 @@ def main() -> None:
     ap.add_argument("--cli", action="store_true", help="also time the whole CLI command")
     ap.add_argument("--cli-repeats", type=int, default=3)
     ap.add_argument("--agreement", action="store_true", help="float32 against float64")
+    ap.add_argument("--dbn-params", help="JSON file of DBN parameters (e.g. slices 15)")
     a = ap.parse_args()
     if a.runs < 1:
         ap.error("--runs must be >= 1")
@@ -130,7 +134,8 @@ def main() -> None:
           f"python {platform.python_version()}, jax {__import__('jax').__version__}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     pd.set_option("display.width", 160)
-    df = bench_models(models, a.dtype, a.runs, a.speed_range, a.scenario)
+    params = {"DBN": jaxcutin.models.dbn.load_params(a.dbn_params)} if a.dbn_params else {}
+    df = bench_models(models, a.dtype, a.runs, a.speed_range, a.scenario, params)
     what = f"range {a.speed_range}" if a.scenario == "cut_in" else "its grid"
     print(f"\n{a.scenario}, per model, {what}, {a.dtype}, median of {a.runs} runs:")
     print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}" if v < 1e4 else f"{v:,.0f}"))

@@ -72,9 +72,12 @@ def main() -> None:
             ref = paper("critical_scenarios", "DBN", ego_kmh=ego, cut_in_kmh=cut)
             n = int(g["crash"].sum())
             avg = g.loc[~g["crash"], "min_ttc"].mean()
-            print(f"  {ego}/{cut}: {n} crashes ({100 * n / len(g):.2f} %), avg TTC {avg:.2f} s; "
-                  f"paper {int(ref['crashes'])} ({ref['crash_pct']} %), {ref['avg_ttc_s']} s; "
-                  f"{100 * (n - ref['crashes']) / ref['crashes']:+.0f} %")
+            line = f"  {ego}/{cut}: {n} crashes ({100 * n / len(g):.2f} %), avg TTC {avg:.2f} s"
+            if pr == "jrc":  # the paper's figures are jrc-protocol figures
+                off = 100 * (n - ref["crashes"]) / ref["crashes"]
+                line += (f"; paper {int(ref['crashes'])} ({ref['crash_pct']} %), "
+                         f"{ref['avg_ttc_s']} s; {off:+.0f} %")
+            print(line)
 
 
 if __name__ == "__main__":
