@@ -57,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
 
+    r = sub.add_parser("reproduce", help="every table and figure of the paper, and a report")
+    r.add_argument("--out", required=True, help="output folder (new or empty, or use --force)")
+    r.add_argument("--force", action="store_true",
+                   help="write into a non-empty --out, replacing the files reproduce writes")
+
     o = sub.add_parser("one-case", help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
                    help="cut_in (default), cut_out or car_following")
@@ -167,6 +172,23 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         f"compile {compile_s:.2f} s, run {run_s:.2f} s "
         f"({len(results):,} model-cases), total {time.perf_counter() - t_start:.2f} s"
     )
+    return 0
+
+
+def cmd_reproduce(a: argparse.Namespace) -> int:
+    from . import reproduce as rp
+
+    t0 = time.perf_counter()
+    try:
+        rp.check_out(a.out, a.force)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+    def progress(msg: str) -> None:
+        _err(f"[{time.perf_counter() - t0:5.1f} s] {msg}")
+
+    path = rp.reproduce(a.out, force=True, progress=progress)
+    print(f"wrote {path} with its tables and figures ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -294,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "sweep":
             return cmd_sweep(args)
+        if args.command == "reproduce":
+            return cmd_reproduce(args)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")

@@ -453,7 +453,10 @@ def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False
 
     The function returns what :func:`run` returns.
     """
-    static = (model_name, bucket_lead(cases.max_lead), bool(trace), check_protocol(protocol))
+    protocol = check_protocol(protocol)
+    if not model_registry.get(model_name).stops_early:
+        protocol = "jrc"  # the protocols differ only for models that end cases early
+    static = (model_name, bucket_lead(cases.max_lead), bool(trace), protocol)
     return cached_compile(_run, static, model_name, cases, params)
 
 

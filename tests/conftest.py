@@ -36,3 +36,19 @@ def paper_tables() -> pd.DataFrame:
 def grid_results() -> pd.DataFrame:
     """Both grids, the four baselines: one sweep for the whole session."""
     return jaxcutin.sweep(scenario="cut_in", speed_range="all", models=BASELINES)
+
+
+@pytest.fixture(scope="session")
+def dbn_grid() -> pd.DataFrame:
+    """Both grids, the DBN (jrc protocol)."""
+    return jaxcutin.sweep(scenario="cut_in", speed_range="all", models=["DBN"])
+
+
+@pytest.fixture(scope="session")
+def reproduced(tmp_path_factory):
+    """One ``jaxcutin reproduce`` run for the session: its output folder."""
+    from jaxcutin import reproduce
+
+    out = tmp_path_factory.mktemp("reproduce")
+    reproduce.reproduce(out)
+    return out

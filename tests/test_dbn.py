@@ -63,11 +63,6 @@ def test_prediction_lets_the_ego_pass_instead_of_braking_alongside():
     assert df["predicted_ahead"].any()
 
 
-@pytest.fixture(scope="session")
-def dbn_grid():
-    return jaxcutin.sweep(models=["DBN"])
-
-
 def test_no_crash_added_relative_to_cc_human_driver(dbn_grid, grid_results):
     """The paper's claim, on every case of both grids (jrc protocol)."""
     cc = grid_results[grid_results["model"] == "CC_human_driver"].reset_index(drop=True)

@@ -1,0 +1,375 @@
+"""``jaxcutin reproduce``: the paper's tables and figures from one run of every sweep.
+
+The numbers come from :func:`jaxcutin.sweep` (both grids, all five models, both
+protocols) and :func:`jaxcutin.traces`; this module turns them into the paper's
+tables (each beside the paper's figures, with the difference) and the data behind
+each figure; :mod:`jaxcutin.figures` draws them and :func:`write_report` writes
+``report.md``. Nothing here changes a number.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from . import api, io, simulate
+from .models import dbn
+
+MODELS = ("FSM", "RSS", "CC_human_driver", "Reg157", "DBN")
+CRITICAL = (("high", 90, 10), ("high", 130, 10), ("low", 30, 10), ("low", 60, 10))
+AVOIDANCE_EGO_KMH = (70, 90, 110, 130)
+PROFILE_CASE = {"ego_kmh": 90.0, "cut_in_kmh": 10.0, "long_dist": 41.0, "lat_vel": 1.7}
+TTC_MAP_PAIR = (110, 10)
+ALL_CRASHES_PAIR = (90, 10)
+DBN_VS_CC_PAIR = (70, 10)
+
+# The paper's table "Comparison of Crash Avoidance Rate and Average Minimum TTC at
+# different Ego Speeds" (not in paper_tables.csv): ego km/h -> (CC %, DBN %, CC s, DBN s)
+PAPER_AVOIDANCE = {70: (80.0, 95.4, 3.00, 1.00), 90: (79.5, 94.5, 2.80, 0.87),
+                   110: (78.0, 96.7, 2.00, 0.96), 130: (77.0, 96.0, 1.10, 0.58)}
+
+
+def _r(x: float) -> float:
+    """Rounded to the paper's two decimals (and no ``-0.0``)."""
+    return round(float(x), 2) + 0.0
+
+
+def paper_tables() -> pd.DataFrame:
+    """The paper's tables as CSV (a copy of the shared ``paper_tables.csv``)."""
+    return pd.read_csv(Path(__file__).parent / "data" / "paper_tables.csv")
+
+
+class Runs(NamedTuple):
+    results: dict  # protocol -> sweep frame (both grids, all five models)
+    profiles: pd.DataFrame  # per-step traces: PROFILE_CASE for every model (jrc)
+    speed_case: dict  # the 70/10 case where CC_human_driver crashes and the DBN does not
+    speed_profiles: pd.DataFrame  # its traces, CC_human_driver and DBN, both protocols
+
+
+def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
+    """Every sweep and trace the tables and figures need, each run once."""
+    results = {}
+    for protocol in simulate.PROTOCOLS:
+        progress(f"sweep: both grids, {len(MODELS)} models, protocol {protocol}")
+        results[protocol] = api.sweep(models=list(MODELS), protocol=protocol,
+                                      progress=progress)
+    case = pick_speed_case(results["jrc"])
+    progress(f"traces: {PROFILE_CASE} for every model; {case} for CC_human_driver and DBN")
+    cases = pd.DataFrame([PROFILE_CASE, case])
+    profiles, speed = [], []
+    for model in MODELS:
+        steps, _ = api.traces(model, cases)
+        steps = steps.assign(model=model, protocol="jrc")
+        profiles.append(steps[steps["case"] == 0])
+        if model in ("CC_human_driver", "DBN"):
+            full, _ = api.traces(model, cases.iloc[[1]], protocol="full")
+            speed += [steps[steps["case"] == 1], full.assign(model=model, protocol="full")]
+    return Runs(results, pd.concat(profiles, ignore_index=True), case,
+                pd.concat(speed, ignore_index=True))
+
+
+def pick_speed_case(results: pd.DataFrame) -> dict:
+    """The 70/10 case for the speed-profile figure, of those where CC_human_driver crashes
+    and the DBN does not (``jrc``): the one where the DBN reacts earliest before
+    CC_human_driver; where the DBN reacts in none of them (its case ended before it
+    braked), the one with the lateral speed nearest 1 m/s and the smallest gap."""
+    ego, cut = DBN_VS_CC_PAIR
+    pair = results[(results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)]
+    cc = pair[pair["model"] == "CC_human_driver"].set_index(["long_dist", "lat_vel"])
+    ours = pair[pair["model"] == "DBN"].set_index(["long_dist", "lat_vel"])
+    avoided = cc["crash"] & ~ours["crash"]
+    if not avoided.any():
+        raise RuntimeError("no 70/10 case where CC_human_driver crashes and the DBN does not")
+    d = pd.DataFrame({"lead": (cc["first_unsafe_s"] - ours["first_unsafe_s"])[avoided]})
+    d = d.reset_index().assign(off=lambda x: (x["lat_vel"] - 1.0).abs())
+    if d["lead"].notna().any():
+        best = d.dropna().sort_values(["lead", "long_dist", "lat_vel"],
+                                      ascending=[False, True, True]).iloc[0]
+    else:
+        best = d.sort_values(["off", "long_dist"]).iloc[0]
+    return {"ego_kmh": float(ego), "cut_in_kmh": float(cut),
+            "long_dist": float(best["long_dist"]), "lat_vel": float(best["lat_vel"])}
+
+
+def avoided_without_braking(results: pd.DataFrame, ego=None, cut=None) -> tuple[int, int]:
+    """``(crashes of CC_human_driver the DBN avoids, of which the DBN never braked)``."""
+    if ego is not None:
+        results = results[(results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)]
+    cc = results[results["model"] == "CC_human_driver"].reset_index(drop=True)
+    ours = results[results["model"] == "DBN"].reset_index(drop=True)
+    avoided = cc["crash"] & ~ours["crash"]
+    return int(avoided.sum()), int((avoided & ours["first_unsafe_s"].isna()).sum())
+
+
+# ---- tables ------------------------------------------------------------------------------
+
+def crash_percentage(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
+    """Table "Crash Percentage by Models": model x speed range x protocol."""
+    rows = []
+    ref = paper[paper["table"] == "crash_percentage"].set_index(["model", "speed_range"])
+    for protocol, res in results.items():
+        table = api.crash_table(res)
+        for model in MODELS:
+            for rng in ("low", "high"):
+                ours = float(table.loc[model, rng])
+                theirs = float(ref.loc[(model, rng), "crash_pct"])
+                rows.append({"protocol": protocol, "model": model, "speed_range": rng,
+                             "crash_pct": _r(ours), "paper_crash_pct": theirs,
+                             "difference": _r(ours - theirs)})
+    return pd.DataFrame(rows)
+
+
+def _pair_stats(res: pd.DataFrame, model: str, ego: float, cut: float) -> tuple:
+    g = res[(res["model"] == model) & (res["ego_kmh"] == ego) & (res["cut_in_kmh"] == cut)]
+    n = int(g["crash"].sum())
+    return n, 100 * n / len(g), float(g.loc[~g["crash"], "min_ttc"].mean())
+
+
+def critical_scenarios(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
+    """Table "Model Performance Statistics Across Some of the Critical Scenarios": crashes,
+    crash %, average TTC (mean minTTC of the non-crash cases) and the TTC improvement by
+    the DBN (the DBN's average TTC minus the model's), ours and the paper's."""
+    ref = paper[paper["table"] == "critical_scenarios"].set_index(
+        ["model", "ego_kmh", "cut_in_kmh"])
+    rows = []
+    for protocol, res in results.items():
+        for rng, ego, cut in CRITICAL:
+            dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
+            paper_dbn_ttc = float(ref.loc[("DBN", ego, cut), "avg_ttc_s"])
+            for model in MODELS:
+                n, pct, ttc = _pair_stats(res, model, ego, cut)
+                p = ref.loc[(model, ego, cut)]
+                gain = None if model == "DBN" else _r(dbn_ttc - ttc)
+                paper_gain = None if model == "DBN" else _r(paper_dbn_ttc - p["avg_ttc_s"])
+                rows.append({
+                    "protocol": protocol, "speed_range": rng, "model": model, "ego_kmh": ego,
+                    "cut_in_kmh": cut, "crashes": n, "crash_pct": _r(pct),
+                    "avg_ttc_s": _r(ttc), "ttc_improvement_by_dbn_s": gain,
+                    "paper_crashes": int(p["crashes"]), "paper_crash_pct": p["crash_pct"],
+                    "paper_avg_ttc_s": p["avg_ttc_s"], "paper_ttc_improvement_s": paper_gain,
+                    "crashes_difference": n - int(p["crashes"]),
+                    "crash_pct_difference": _r(pct - p["crash_pct"]),
+                    "avg_ttc_difference_s": _r(ttc - p["avg_ttc_s"]),
+                })
+    return pd.DataFrame(rows)
+
+
+def avoidance(results: dict) -> pd.DataFrame:
+    """Table "Crash Avoidance Rate and Average Minimum TTC at different Ego Speeds": per
+    high-grid ego speed (all its cut-in speeds), CC_human_driver and the DBN: avoidance
+    rate (100 - crash %) and the mean minTTC of the non-crash cases; the paper's beside."""
+    rows = []
+    for protocol, res in results.items():
+        for ego in AVOIDANCE_EGO_KMH:
+            g = res[res["ego_kmh"] == ego]
+            stat = {}
+            for model in ("CC_human_driver", "DBN"):
+                m = g[g["model"] == model]
+                stat[model] = (100 * (1 - m["crash"].mean()),
+                               float(m.loc[~m["crash"], "min_ttc"].mean()))
+            (cc_a, cc_t), (d_a, d_t) = stat["CC_human_driver"], stat["DBN"]
+            p = PAPER_AVOIDANCE[ego]
+            rows.append({
+                "protocol": protocol, "ego_kmh": ego,
+                "cc_avoidance_pct": _r(cc_a), "dbn_avoidance_pct": _r(d_a),
+                "improved_pct": _r(d_a - cc_a),
+                "cc_min_ttc_s": _r(cc_t), "dbn_min_ttc_s": _r(d_t),
+                "improved_s": _r(d_t - cc_t),
+                "paper_cc_avoidance_pct": p[0], "paper_dbn_avoidance_pct": p[1],
+                "paper_improved_pct": round(p[1] - p[0], 1),
+                "paper_cc_min_ttc_s": p[2], "paper_dbn_min_ttc_s": p[3],
+                "paper_improved_s": _r(p[2] - p[3]),
+            })
+    return pd.DataFrame(rows)
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """A frame as a Markdown table (empty cells for missing values)."""
+    def cell(v):
+        if v is None or (isinstance(v, float) and np.isnan(v)):
+            return ""
+        return f"{v:.2f}" if isinstance(v, float) else str(v)
+    lines = ["| " + " | ".join(df.columns) + " |", "| " + " | ".join("---" for _ in df.columns)
+             + " |"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |"
+              for row in df.itertuples(index=False)]
+    return "\n".join(lines) + "\n"
+
+
+TABLES = {
+    "crash_percentage": "Crash Percentage by Models",
+    "critical_scenarios": "Model Performance Statistics Across Some of the Critical Scenarios",
+    "crash_avoidance": "Crash Avoidance Rate and Average Minimum TTC at different Ego Speeds",
+}
+
+
+def tables(runs: Runs, paper: pd.DataFrame | None = None) -> dict[str, pd.DataFrame]:
+    paper = paper_tables() if paper is None else paper
+    return {"crash_percentage": crash_percentage(runs.results, paper),
+            "critical_scenarios": critical_scenarios(runs.results, paper),
+            "crash_avoidance": avoidance(runs.results)}
+
+
+# ---- the whole command -------------------------------------------------------------------
+
+def check_out(out, force: bool) -> Path:
+    """The output folder, checked before any sweep: a non-empty folder needs ``force``."""
+    out = Path(out)
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise ValueError(f"--out {str(out)!r} exists and is not empty; pass --force to "
+                         "replace the files reproduce writes there, or choose a new folder")
+    return io.check_out_dir(out)
+
+
+def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda s: None):
+    """Run every sweep once and write the tables (CSV and Markdown), the figures (PNG)
+    and ``report.md`` under ``out``. Returns the report's path."""
+    from . import figures
+
+    out = check_out(out, force)
+    t0 = time.perf_counter()
+    runs = run_all(progress)
+    progress(f"sweeps and traces done in {time.perf_counter() - t0:.1f} s; writing tables")
+    tabs = tables(runs)
+    for name, df in tabs.items():
+        io.write_csv_atomic(df, out / f"{name}.csv")
+        io.replace_atomic(out / f"{name}.md", lambda f, d=df: f.write(markdown(d)), mode="w")
+    for protocol, res in runs.results.items():
+        io.write_csv_atomic(api.summary(res), out / f"summary_{protocol}.csv")
+    progress("drawing figures")
+    figs = figures.draw_all(runs, out)
+    path = write_report(out, runs, tabs, figs)
+    progress(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
+    return path
+
+
+def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
+    """``report.md``: the tables and figures in the paper's order, one or two sentences each."""
+    def table(name: str, protocol: str) -> str:
+        df = tabs[name]
+        df = df[df["protocol"] == protocol].drop(columns="protocol")
+        if protocol != "jrc":  # the paper's figures are jrc figures: ours alone here
+            df = df[[c for c in df.columns if not c.startswith("paper")
+                     and not c.endswith("difference") and not c.endswith("difference_s")]]
+        return markdown(df)
+
+    case = runs.speed_case
+    p = dbn.DBNParams()
+    sp = runs.speed_profiles
+    ended = {pr: sp[(sp["model"] == "DBN") & (sp["protocol"] == pr) & sp["active"]]
+             for pr in ("jrc", "full")}
+    dbn_end_s = ended["jrc"]["time_s"].iloc[-1]
+    dbn_full_crash = "crashes" if ended["full"]["crash_after"].any() else "does not crash"
+    dbn_full_unsafe = ended["full"].loc[~ended["full"]["safe"], "time_s"]
+    dbn_full_brake = (f"its first unsafe step is at t = {dbn_full_unsafe.iloc[0]:.1f} s"
+                      if not dbn_full_unsafe.empty else "it never brakes")
+    av70, nobrake70 = avoided_without_braking(runs.results["jrc"], *DBN_VS_CC_PAIR)
+    av_all, nobrake_all = avoided_without_braking(runs.results["jrc"])
+    av_full, nobrake_full = avoided_without_braking(runs.results["full"])
+    prof = runs.profiles
+    prof_crash = [m for m in MODELS if prof.loc[prof["model"] == m, "crash_after"].any()]
+    pct = tabs["crash_percentage"]
+    jrc = pct[pct["protocol"] == "jrc"].set_index(["model", "speed_range"])["crash_pct"]
+    text = f"""# jaxcutin: the paper's tables and figures
+
+Made by `jaxcutin reproduce`: both cut-in grids (29,970 cases) with the five models
+FSM, RSS, CC_human_driver, Reg157 and DBN, under both protocols: `jrc` (cases end as
+JRC-FSM ends them: CC_human_driver's early stop, and the DBN's own rule) and `full`
+(no case ends before its horizon). The paper's figures are `jrc` figures. Every
+number below is what `jaxcutin sweep` gives; the tables are also in the CSV and
+Markdown files beside this report. The DBN runs with threshold {p.threshold:g} (fitted
+outside the grids) and the paper's sigmoid constants; see the README's "The DBN".
+
+## 1. Crash avoidance rate and average minimum TTC by ego speed
+
+Per high-speed ego speed, over all its cut-in speeds and cases: the avoidance rate is
+100 - crash %, the TTC is the mean minTTC of the cases without a crash.
+
+{table("crash_avoidance", "jrc")}
+The paper's figures for this table cannot be reproduced: from the reference,
+CC_human_driver's avoidance rates at 70/90/110/130 km/h are the ones above, not the
+paper's 80.0/79.5/78.0/77.0; and the paper's DBN column cannot hold together with its
+own critical-scenario table: 26.30 % DBN crashes at 130/10 km/h alone, one of the four
+cut-in speeds at 130 km/h, are 6.6 % of all 130 km/h cases, so the DBN cannot avoid
+96.0 % of them. The paper's minTTC columns also run the wrong way for an improvement
+(its DBN TTC is the smaller one, and "improved" is CC_human_driver's minus the DBN's);
+ours are the DBN's minus CC_human_driver's. Under `full`:
+
+{table("crash_avoidance", "full")}
+## 2. The DBN against CC_human_driver: speed profiles of one case
+
+![speed profiles]({figs["speed_profiles"].name})
+
+The case: ego {case["ego_kmh"]:g} km/h, cut-in {case["cut_in_kmh"]:g} km/h, gap
+{case["long_dist"]:g} m, lateral speed {case["lat_vel"]:g} m/s, one of the {av70} 70/10
+cases where CC_human_driver crashes and the DBN does not (`jrc`; chosen as
+`reproduce.pick_speed_case` says). Unlike the paper's figure, the DBN does not brake
+here: in {nobrake70} of those {av70} cases its `jrc` case ends before it ever reacts (at
+t = {dbn_end_s:.1f} s here: lateral danger with the TTC still above 2 s), so no crash is
+counted. Run on (`full`, dashed), {dbn_full_brake} and it {dbn_full_crash}. Over both
+grids, {nobrake_all} of the {av_all} crashes of CC_human_driver that the DBN avoids under
+`jrc` are cases it ends without braking; under `full` it avoids {av_full}, of which it
+ends {nobrake_full} without braking.
+
+## 3. The DBN against CC_human_driver at 70/10 km/h
+
+![DBN against CC_human_driver]({figs["dbn_vs_cc"].name})
+
+Every 70/10 case by initial distance and lateral speed: crashes of both models,
+crashes the DBN avoids, and crashes it adds, under each protocol (the paper claims no
+added crash; here there are {int(figs["dbn_vs_cc_counts"]["added"])} at 70/10 under `jrc`).
+
+## 4. minTTC maps at 110/10 km/h
+
+![minTTC maps]({figs["ttc_maps"].name})
+
+Each model's minTTC over initial distance and lateral speed (red 0 s to green 4 s),
+black crosses where it crashes.
+
+## 5. All models' crashes at 90/10 km/h
+
+![all crashes at 90/10]({figs["all_crashes"].name})
+
+One marker per model and crash case, side by side within each grid cell.
+
+## 6. Crash percentage by model
+
+{table("crash_percentage", "jrc")}
+Our baselines equal the paper to every printed digit; the DBN is the paper's model
+rebuilt from its text ({jrc[("DBN", "low")]:.2f} / {jrc[("DBN", "high")]:.2f} % against
+6.81 / 9.22 %; the README says what the paper leaves open). Under `full`:
+
+{table("crash_percentage", "full")}
+![crash % by ego speed]({figs["crash_by_speed"].name})
+
+## 7. Model performance statistics across the critical scenarios
+
+Crashes, crash % and average TTC (mean minTTC of the non-crash cases) of each
+model, and the TTC improvement by the DBN (its average TTC minus the model's), with
+the paper's figures and the differences.
+
+{table("critical_scenarios", "jrc")}
+Under `full`:
+
+{table("critical_scenarios", "full")}
+## 8. Speed, deceleration and jerk of the five models at 90/10 km/h, 1.7 m/s, 41 m
+
+![profiles]({figs["profiles"].name})
+
+Models that crash in this case: {", ".join(prof_crash) or "none"} (the paper shows the
+DBN avoiding it). The DBN starts releasing the pedal when P(LE) passes its threshold,
+before CC_human_driver, and then brakes with CC_human_driver's jerk-limited reaction.
+
+## 9. P(LE) over time in that case
+
+![P(LE)]({figs["p_le"].name})
+
+The DBN's filtered probability of a lane change against its threshold, with the
+first unsafe steps of the DBN and of CC_human_driver.
+"""
+    return io.replace_atomic(out / "report.md", lambda f: f.write(text), mode="w")

@@ -1,0 +1,116 @@
+"""`jaxcutin reproduce`: its tables equal what sweep gives, its figures show the sweep's data."""
+
+from __future__ import annotations
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pytest
+
+import jaxcutin
+from jaxcutin import cli, figures, reproduce
+
+KEYS = ["model", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
+
+
+@pytest.fixture(scope="module")
+def swept() -> dict:
+    """Both protocols from sweep itself (compiled programs are shared within the session)."""
+    return {pr: jaxcutin.sweep(models="all", protocol=pr) for pr in ("jrc", "full")}
+
+
+def test_crash_percentage_table_equals_sweep(reproduced, swept, grid_results, dbn_grid):
+    table = pd.read_csv(reproduced / "crash_percentage.csv")
+    assert len(table) == 2 * 5 * 2
+    for pr, res in swept.items():
+        ours = jaxcutin.crash_table(res)
+        for row in table[table["protocol"] == pr].itertuples():
+            assert row.crash_pct == round(float(ours.loc[row.model, row.speed_range]), 2)
+            assert row.difference == pytest.approx(row.crash_pct - row.paper_crash_pct,
+                                                   abs=0.006)
+    # the jrc rows also equal the session's own sweeps of the grids
+    jrc = pd.concat([grid_results, dbn_grid])
+    direct = jrc.groupby(["model", "speed_range"])["crash"].mean() * 100
+    for row in table[table["protocol"] == "jrc"].itertuples():
+        assert row.crash_pct == round(float(direct[(row.model, row.speed_range)]), 2)
+
+
+def test_critical_and_avoidance_tables_equal_sweep(reproduced, swept):
+    crit = pd.read_csv(reproduced / "critical_scenarios.csv")
+    avoid = pd.read_csv(reproduced / "crash_avoidance.csv")
+    for pr, res in swept.items():
+        summ = jaxcutin.summary(res).set_index(["model", "ego_kmh", "cut_in_kmh"])
+        rows = crit[crit["protocol"] == pr]
+        assert len(rows) == 4 * 5
+        for row in rows.itertuples():
+            s = summ.loc[(row.model, row.ego_kmh, row.cut_in_kmh)]
+            assert row.crashes == s["crashes"]
+            assert row.crash_pct == round(float(s["crash_pct"]), 2)
+            assert row.avg_ttc_s == round(float(s["avg_min_ttc"]), 2)
+            if row.model != "DBN":
+                dbn_ttc = summ.loc[("DBN", row.ego_kmh, row.cut_in_kmh), "avg_min_ttc"]
+                assert row.ttc_improvement_by_dbn_s == round(dbn_ttc - s["avg_min_ttc"], 2)
+        for row in avoid[avoid["protocol"] == pr].itertuples():
+            for model, col in (("CC_human_driver", "cc"), ("DBN", "dbn")):
+                g = res[(res["model"] == model) & (res["ego_kmh"] == row.ego_kmh)]
+                assert getattr(row, f"{col}_avoidance_pct") == round(
+                    100 * (1 - g["crash"].mean()), 2)
+                assert getattr(row, f"{col}_min_ttc_s") == round(
+                    g.loc[~g["crash"], "min_ttc"].mean(), 2)
+
+
+def test_report_shows_every_table_and_figure(reproduced):
+    report = (reproduced / "report.md").read_text()
+    pngs = sorted(p.name for p in reproduced.glob("*.png"))
+    assert len(pngs) == 7
+    for name in pngs:
+        assert f"]({name})" in report
+        image = mpimg.imread(reproduced / name)
+        assert image.shape[0] > 300 and image.shape[1] > 600
+        assert image[..., :3].std() > 0.05  # not blank
+    for name in reproduce.TABLES:
+        md = (reproduced / f"{name}.md").read_text()
+        first_row = md.splitlines()[2]  # a jrc row; the report leaves out the protocol
+        assert first_row.startswith("| jrc | ")
+        assert "| " + first_row[len("| jrc | "):] in report
+
+
+def test_figure_data_is_the_sweep_data(swept):
+    jrc = swept["jrc"]
+    for model, (ttc, crashes) in figures.ttc_map_data(jrc, 110, 10).items():
+        g = jrc[(jrc["model"] == model) & (jrc["ego_kmh"] == 110) & (jrc["cut_in_kmh"] == 10)]
+        want = g.loc[g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True)
+        pd.testing.assert_frame_equal(crashes, want)  # the crosses are exactly the crashes
+        assert np.isnan(ttc.to_numpy()).sum() == len(want)  # no colour under a cross
+        ok = g[~g["crash"]].iloc[0]
+        assert ttc.loc[ok["lat_vel"], ok["long_dist"]] == ok["min_ttc"]
+    points = figures.crash_points_data(jrc, 90, 10)
+    assert {m: len(p) for m, p in points.items()} == {
+        m: int(jrc[(jrc["model"] == m) & (jrc["ego_kmh"] == 90)
+                   & (jrc["cut_in_kmh"] == 10)]["crash"].sum()) for m in reproduce.MODELS}
+    cat = figures.dbn_vs_cc_data(jrc, 70, 10)
+    assert len(cat) == 1080
+    assert (cat["category"] == 3).sum() == 0  # no crash added at 70/10
+    by_speed = figures.crash_by_speed_data(swept)
+    row = by_speed[(by_speed["protocol"] == "full") & (by_speed["model"] == "DBN")
+                   & (by_speed["ego_kmh"] == 90)]["crash_pct"].iloc[0]
+    full = swept["full"]
+    assert row == full[(full["model"] == "DBN") & (full["ego_kmh"] == 90)]["crash"].mean() * 100
+
+
+def test_speed_case_is_one_cc_crashes_and_dbn_does_not(swept):
+    case = reproduce.pick_speed_case(swept["jrc"])
+    jrc = swept["jrc"].set_index(KEYS)["crash"]
+    key = (case["ego_kmh"], case["cut_in_kmh"], case["long_dist"], case["lat_vel"])
+    assert jrc[("CC_human_driver", *key)] and not jrc[("DBN", *key)]
+
+
+def test_reproduce_refuses_a_non_empty_out(tmp_path, capsys):
+    (tmp_path / "old.txt").write_text("keep me")
+    assert cli.main(["reproduce", "--out", str(tmp_path)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.txt"]
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert cli.main(["reproduce", "--out", str(blocker / "sub")]) == 2
+    assert "cannot be written" in capsys.readouterr().err
