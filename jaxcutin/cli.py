@@ -62,6 +62,16 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true",
                    help="write into a non-empty --out, replacing the files reproduce writes")
 
+    t = sub.add_parser("tune", help="fit the DBN's LE sigmoid with jax.grad (optax Adam)")
+    t.add_argument("--objective", default="labels",
+                   help="labels (default): lane-change labels of the paper's calibration "
+                        "scenario; the crash objective is not built yet")
+    t.add_argument("--out", required=True, help="the --dbn-params JSON file to write")
+    t.add_argument("--steps", type=int, default=300, help="optimiser steps (default 300)")
+    t.add_argument("--lr", type=float, default=0.05, help="Adam's learning rate (default 0.05)")
+    t.add_argument("--seed", type=int, default=0,
+                   help="0: start at the paper's constants; other: a perturbed start")
+
     o = sub.add_parser("one-case", help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
                    help="cut_in (default), cut_out or car_following")
@@ -192,6 +202,35 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(a: argparse.Namespace) -> int:
+    from . import tune
+
+    try:
+        tune.check_args(a.objective, a.steps, a.lr)
+        out = io.check_out_file(a.out)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    every = max(1, a.steps // 20)
+
+    def progress(step: int, loss: float) -> None:
+        if step % every == 0 or step == a.steps:
+            _err(f"step {step:5d}  loss {loss:.6f}")
+
+    try:
+        r = tune.tune(a.objective, a.steps, a.lr, a.seed, progress=progress)
+    except tune.TuneError as e:
+        raise UsageError(str(e)) from None
+    tune.write_params(r.params, out)
+    paper = r.start if a.seed == 0 else None
+    print(f"loss {r.losses[0]:.4f} -> {r.losses[-1]:.4f} in {a.steps} steps")
+    for name in tune.NAMES:
+        ref = f" (start {getattr(paper, name):.4g})" if paper is not None else ""
+        print(f"{name} = {getattr(r.params, name):.6g}{ref}")
+    print(f"threshold = {r.params.threshold:.4g} (balanced accuracy {r.balanced_accuracy:.3f})")
+    print(f"wrote {out}; use it with jaxcutin sweep --models DBN --dbn-params {out}")
+    return 0
+
+
 ONE_CASE_ARGS = {
     "cut_in": {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
                "long_dist": "--front-distance", "lat_vel": "--lateral-speed"},
@@ -318,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sweep(args)
         if args.command == "reproduce":
             return cmd_reproduce(args)
+        if args.command == "tune":
+            return cmd_tune(args)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")
