@@ -11,7 +11,8 @@ configure_jax()
 
 from . import lane, models, scenario, simulate  # noqa: E402
 from .api import crash_table, lane_trace, summary, sweep, trace, traces  # noqa: E402
+from .tuning import tune  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["crash_table", "lane", "lane_trace", "models", "scenario", "simulate", "summary",
-           "sweep", "trace", "traces"]
+           "sweep", "trace", "traces", "tune"]

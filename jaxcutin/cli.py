@@ -65,7 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="fit the DBN's LE sigmoid with jax.grad (optax Adam)")
     t.add_argument("--objective", default="labels",
                    help="labels (default): lane-change labels of the paper's calibration "
-                        "scenario; the crash objective is not built yet")
+                        "scenario; crashes: soft crashes and braking comfort through the "
+                        "relaxed simulator on a training grid")
     t.add_argument("--out", required=True, help="the --dbn-params JSON file to write")
     t.add_argument("--steps", type=int, default=300, help="optimiser steps (default 300)")
     t.add_argument("--lr", type=float, default=0.05, help="Adam's learning rate (default 0.05)")
@@ -203,7 +204,7 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
 
 
 def cmd_tune(a: argparse.Namespace) -> int:
-    from . import tune
+    from . import tuning as tune
 
     try:
         tune.check_args(a.objective, a.steps, a.lr)
@@ -226,7 +227,9 @@ def cmd_tune(a: argparse.Namespace) -> int:
     for name in tune.NAMES:
         ref = f" (start {getattr(paper, name):.4g})" if paper is not None else ""
         print(f"{name} = {getattr(r.params, name):.6g}{ref}")
-    print(f"threshold = {r.params.threshold:.4g} (balanced accuracy {r.balanced_accuracy:.3f})")
+    how = (f"balanced accuracy {r.balanced_accuracy:.3f}" if a.objective == "labels"
+           else "fitted with the constants")
+    print(f"threshold = {r.params.threshold:.4g} ({how})")
     print(f"wrote {out}; use it with jaxcutin sweep --models DBN --dbn-params {out}")
     return 0
 

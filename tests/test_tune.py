@@ -8,7 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxcutin import cli, tune
+from jaxcutin import cli
+from jaxcutin import tuning as tune
 from jaxcutin.dbn import calibrate
 from jaxcutin.models import dbn
 
@@ -52,7 +53,6 @@ def test_nan_loss_stops_and_names_the_step():
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--objective", "crashes"], "crash objective is not built yet"),
     (["--objective", "speed"], "objective must be one of"),
     (["--steps", "0"], "steps must be a whole number >= 1"),
     (["--lr", "-1"], "learning rate must be a finite number > 0"),
