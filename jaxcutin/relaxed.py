@@ -218,3 +218,24 @@ def agreement(t: Track, hard_crash: np.ndarray, p: dbn.DBNParams, taus,
         rows.append({"tau": tau, "agreement": float(np.mean((soft > 0.5) == hard_crash)),
                      "mean_abs_diff": float(np.mean(np.abs(soft - hard_crash)))})
     return pd.DataFrame(rows)
+
+
+def agreement_on(cases: pd.DataFrame, p: dbn.DBNParams, taus, protocol: str = "full",
+                 chunk: int = 5000) -> pd.DataFrame:
+    """:func:`agreement` on any cases (an evaluation grid, say), against the hard
+    simulator's DBN, in chunks of ``chunk`` cases (a track holds the filter's posteriors)."""
+    from . import api
+
+    hard = api.sweep(models=["DBN"], cases=cases, params={"DBN": p}, protocol=protocol)
+    hard = hard["crash"].to_numpy()
+    soft = {tau: [] for tau in taus}
+    for lo in range(0, len(cases), chunk):
+        t = track(cases.iloc[lo:lo + chunk])
+        for tau in taus:
+            soft[tau].append(np.asarray(run(t, p, float(tau), protocol).crash))
+    rows = []
+    for tau in taus:
+        x = np.concatenate(soft[tau])
+        rows.append({"tau": tau, "agreement": float(np.mean((x > 0.5) == hard)),
+                     "mean_abs_diff": float(np.mean(np.abs(x - hard)))})
+    return pd.DataFrame(rows)

@@ -43,7 +43,11 @@ def main() -> None:
     ap.add_argument("--label-steps", type=int, default=300)
     ap.add_argument("--crash-steps", type=int, default=60)
     ap.add_argument("--out", default="tuned")
+    ap.add_argument("--agreement-only", action="store_true",
+                    help="only the relaxed-to-hard agreement tables")
     a = ap.parse_args()
+    if a.agreement_only:
+        return agreement()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     fits = {"paper": dbn.DBNParams()}
@@ -61,12 +65,19 @@ def main() -> None:
     pd.set_option("display.width", 160)
     print("\nhard simulator, both evaluation grids:")
     print(pd.DataFrame(rows).to_string(index=False))
-    cases = tune.training_grid()
-    track = relaxed.track(cases)
-    hard = jaxcutin.sweep(models=["DBN"], cases=cases, protocol="full")["crash"].to_numpy()
-    print("\nrelaxed against hard, training grid (full protocol, paper's constants):")
-    print(relaxed.agreement(track, hard, dbn.DBNParams(), [0.1, 0.03, 0.01]).to_string(
-        index=False))
+    agreement()
+
+
+def agreement() -> None:
+    columns = list(jaxcutin.scenario.CASE_COLUMNS)
+    grids = {"training grid": tune.training_grid(),
+             "evaluation grids": jaxcutin.api.case_frame("all")[columns]}
+    for name, cases in grids.items():
+        for protocol in simulate.PROTOCOLS:
+            table = relaxed.agreement_on(cases, dbn.DBNParams(), [0.1, 0.03, 0.01], protocol)
+            print(f"\nrelaxed against hard crash outcomes, {name} ({len(cases):,} cases), "
+                  f"protocol {protocol}, the paper's constants:")
+            print(table.to_string(index=False))
 
 
 if __name__ == "__main__":
