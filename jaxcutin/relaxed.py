@@ -84,7 +84,7 @@ def track(frame: pd.DataFrame, chunk: int = 1024) -> Track:
 @partial(jax.jit, static_argnames=("p",))
 def _filter(e_dy0, e_v, p: dbn.DBNParams):
     """The DBN's window filter over every step: posteriors and their places."""
-    c, sup = dbn._tables(p)
+    c, sup = dbn.network(p)
 
     def one(e_d, e_v):
         def body(w, xs):

@@ -114,3 +114,9 @@ def test_reproduce_refuses_a_non_empty_out(tmp_path, capsys):
     blocker.write_text("")
     assert cli.main(["reproduce", "--out", str(blocker / "sub")]) == 2
     assert "cannot be written" in capsys.readouterr().err
+
+
+def test_packaged_paper_tables_are_the_fixture():
+    from conftest import DATA
+
+    pd.testing.assert_frame_equal(reproduce.paper_tables(), pd.read_csv(DATA / "paper_tables.csv"))

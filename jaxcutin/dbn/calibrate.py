@@ -77,7 +77,7 @@ def p_le(samples: Samples, p: dbn.DBNParams | None = None):
     """``P(LE | evidence so far)`` at every step of every calibration case (cases, steps);
     differentiable in the sigmoid constants of ``p``."""
     p = p or dbn.DBNParams()
-    c, sup = dbn._tables(p)
+    c, sup = dbn.network(p)
     factors = le.sigmoid_factors(p, dbn.GRID)
     run = jax.vmap(lambda d, v: le.window_sequence(sup, c, d, v, factors))
     return run(jnp.asarray(samples.e_dy0), jnp.asarray(samples.e_v))

@@ -86,7 +86,8 @@ def tables(dy0_sigma_m: float, v_sigma_mps: float, v_process_sigma_mps: float):
         return jax.tree.map(jnp.asarray, c), le.support(c)
 
 
-def _tables(p: DBNParams):
+def network(p: DBNParams):
+    """The tables and window support for ``p`` (cached by its noise levels)."""
     return tables(float(p.dy0_sigma_m), float(p.v_sigma_mps), float(p.v_process_sigma_mps))
 
 
@@ -108,7 +109,7 @@ class DBNState(NamedTuple):
 
 
 def init(p: DBNParams) -> DBNState:
-    _, sup = _tables(p)
+    _, sup = network(p)
     like = jnp.asarray(p.threshold)
     w = le.window_start(sup, like.dtype)
     k = max(int(p.slices), 1)
@@ -128,7 +129,7 @@ def lane_offset_m(p: DBNParams, o: Obs):
 
 
 def _filter(p: DBNParams, s: DBNState, o: Obs) -> DBNState:
-    c, sup = _tables(p)
+    c, sup = network(p)
     e_d = le.evidence_index(lane_offset_m(p, o), GRID.dy0_mess)
     e_v = le.evidence_index(o.cut_vy_mps, GRID.v_mess)
     if p.slices:
