@@ -186,3 +186,10 @@ def test_one_case_dbn_writes_its_nodes(tmp_path, capsys):
     df = pd.read_csv(out)
     for col in ("p_le", "safe_lat", "safe_long", "predicted_ahead", "lateral_danger", "safe"):
         assert col in df.columns
+
+
+def test_float32_runs_and_mostly_agrees():
+    f32 = jaxcutin.sweep(models=["DBN"], cases=CASES, dtype="float32")
+    f64 = jaxcutin.sweep(models=["DBN"], cases=CASES)
+    assert (f32["crash"] == f64["crash"]).mean() >= 0.8
+    np.testing.assert_allclose(f32["min_ttc"], f64["min_ttc"], atol=0.05)

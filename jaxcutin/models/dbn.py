@@ -115,7 +115,8 @@ def init(p: DBNParams) -> DBNState:
     k = max(int(p.slices), 1)
     false = jnp.array(False)
     return DBNState(
-        brake=cc.init(p.cc), le_factors=le.sigmoid_factors(p, GRID),
+        brake=cc.init(p.cc),
+        le_factors=tuple(f.astype(like.dtype) for f in le.sigmoid_factors(p, GRID)),
         belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=jnp.int32(0),
         last_dy0=jnp.zeros((k,), jnp.int32), last_v=jnp.zeros((k,), jnp.int32),
         p_le=jnp.zeros_like(like), safe_lat=false, safe_long=false, predicted_ahead=false,
@@ -130,6 +131,8 @@ def lane_offset_m(p: DBNParams, o: Obs):
 
 def _filter(p: DBNParams, s: DBNState, o: Obs) -> DBNState:
     c, sup = network(p)
+    dtype = s.belief.dtype  # the sweep's (float32 runs keep float32 tables)
+    c = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, c)
     e_d = le.evidence_index(lane_offset_m(p, o), GRID.dy0_mess)
     e_v = le.evidence_index(o.cut_vy_mps, GRID.v_mess)
     if p.slices:
