@@ -74,6 +74,7 @@ class CutInCases:
     ramp_step_mps: np.ndarray  # lateral-speed step of the lead-in: -1.5 / freq
     follow_accel_mps2: np.ndarray
     one: np.ndarray  # 1.0: dividing by it marks a value for XLA to compute once (simulate.py)
+    stop_ok: np.ndarray  # bool: a model may end the case early (protocol jrc; False: full)
 
     @property
     def n(self) -> int:
@@ -234,4 +235,5 @@ def make_cases(df: pd.DataFrame | Mapping[str, np.ndarray], dtype=np.float64) ->
         ramp_step_mps=full(LAT_ACCEL_MPS2 / FREQ_HZ),
         follow_accel_mps2=full(FOLLOW_ACCEL_MPS2),
         one=full(1.0),
+        stop_ok=np.ones(n, dtype=bool),
     )

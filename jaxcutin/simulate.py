@@ -23,6 +23,7 @@ longest and masks the rest.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -249,7 +250,7 @@ def _step(model, params, c: CutInCases, lead: LeadSample | None, carry: Carry, k
         hit & ~carry.crash, jnp.where(carry.ego_x_m > cut_x, 1, 2), carry.crash_type
     )
     unsafe_now = active & ~chk.safe
-    stop_now = active & chk.stop if model.stops_early else jnp.zeros_like(active)
+    stop_now = active & chk.stop & c.stop_ok if model.stops_early else jnp.zeros_like(active)
     keep_fuzzy = active & ~stop_now  # the reference breaks before taking the step's maxima
 
     # The next index: the simulated sample, or the ego's plan once the loop has ended
@@ -324,16 +325,13 @@ def check_protocol(protocol: str) -> str:
     return protocol
 
 
-def simulate_case(model_name: str, max_lead: int, trace: bool, protocol: str, params,
-                  c: CutInCases):
+def simulate_case(model_name: str, max_lead: int, trace: bool, params, c: CutInCases):
     """One case over the whole horizon: its :class:`Outcome` (and per-step rows if ``trace``).
 
-    ``protocol``: ``"jrc"`` ends cases as JRC-FSM does (CC_human_driver's early stop);
-    ``"full"`` ends no case before its horizon.
+    ``c.stop_ok`` is the protocol: True (``"jrc"``) ends cases as JRC-FSM does
+    (CC_human_driver's early stop); False (``"full"``) ends no case before its horizon.
     """
     model = model_registry.get(model_name)
-    if protocol == "full":
-        model = model._replace(stops_early=False)
     lead = lead_in(c, max_lead + 1)
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
@@ -379,9 +377,9 @@ def simulate_case(model_name: str, max_lead: int, trace: bool, protocol: str, pa
     return (out, rows) if trace else out
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _run(model_name: str, max_lead: int, trace: bool, protocol: str, params, cases: CutInCases):
-    one = partial(simulate_case, model_name, max_lead, trace, protocol)
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _run(model_name: str, max_lead: int, trace: bool, params, cases: CutInCases):
+    one = partial(simulate_case, model_name, max_lead, trace)
     chunk = model_registry.get(model_name).batch_chunk
     n = jax.tree.leaves(cases)[0].shape[0]
     if chunk and n > chunk:
@@ -453,10 +451,11 @@ def prepare(model_name: str, cases: CutInCases, params=None, trace: bool = False
 
     The function returns what :func:`run` returns.
     """
-    protocol = check_protocol(protocol)
-    if not model_registry.get(model_name).stops_early:
-        protocol = "jrc"  # the protocols differ only for models that end cases early
-    static = (model_name, bucket_lead(cases.max_lead), bool(trace), protocol)
+    # the protocol is a per-case leaf, not part of the program: jrc and full share one
+    # compiled program per model (only models that end cases early read it)
+    stop_ok = np.full(cases.n, check_protocol(protocol) == "jrc")
+    cases = dataclasses.replace(cases, stop_ok=stop_ok)
+    static = (model_name, bucket_lead(cases.max_lead), bool(trace))
     return cached_compile(_run, static, model_name, cases, params)
 
 

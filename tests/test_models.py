@@ -125,7 +125,7 @@ def test_jit_equals_no_jit(model):
     jitted = simulate.run(model, cases)
     params = simulate.broadcast_params(models.get(model).params_cls(), cases.n)
     with jax.disable_jit():
-        plain = simulate._run(model, cases.max_lead, False, "jrc", params, cases)
+        plain = simulate._run(model, cases.max_lead, False, params, cases)
     for a, b in zip(jitted, plain, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
