@@ -36,17 +36,13 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _pair(results: pd.DataFrame, ego: float, cut: float) -> pd.DataFrame:
-    return results[(results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)]
-
-
 # ---- minTTC maps with crash crosses -------------------------------------------------------
 
 def ttc_map_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
     """Per model: ``(minTTC matrix lat_vel x long_dist with NaN at crashes, crash cases)``."""
     out = {}
     for model in rp.MODELS:
-        g = _pair(results[results["model"] == model], ego, cut)
+        g = rp.pair(results, ego, cut, model)
         ttc = g.assign(ttc=g["min_ttc"].where(~g["crash"])).pivot_table(
             index="lat_vel", columns="long_dist", values="ttc", dropna=False)
         out[model] = (ttc, g.loc[g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True))
@@ -78,7 +74,7 @@ def ttc_maps(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
 
 def crash_points_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
     """Per model: its crash cases ``(long_dist, lat_vel)``."""
-    return {m: _pair(results[results["model"] == m], ego, cut).loc[
+    return {m: rp.pair(results, ego, cut, m).loc[
         lambda g: g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True)
         for m in rp.MODELS}
 
@@ -110,8 +106,8 @@ CATEGORIES = ("neither", "both crash", "avoided by the DBN", "added by the DBN")
 def dbn_vs_cc_data(results: pd.DataFrame, ego: float, cut: float) -> pd.DataFrame:
     """Per case: ``long_dist, lat_vel, category`` (index into :data:`CATEGORIES`)."""
     keys = ["long_dist", "lat_vel"]
-    cc = _pair(results[results["model"] == "CC_human_driver"], ego, cut).set_index(keys)
-    ours = _pair(results[results["model"] == "DBN"], ego, cut).set_index(keys)["crash"]
+    cc = rp.pair(results, ego, cut, "CC_human_driver").set_index(keys)
+    ours = rp.pair(results, ego, cut, "DBN").set_index(keys)["crash"]
     cc = cc["crash"].reindex(ours.index)
     cat = np.select([cc & ours, cc & ~ours, ~cc & ours], [1, 2, 3], 0)
     return pd.DataFrame({"category": cat}, index=ours.index).reset_index()

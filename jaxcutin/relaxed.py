@@ -67,10 +67,7 @@ def track(frame: pd.DataFrame, chunk: int = 1024) -> Track:
         _, rows = hard.run("CC_human_driver", cases, trace=True, protocol="full")
         active = np.asarray(rows.active)
         cut_y = np.asarray(rows.cut_y_m)
-        dy0 = (cut_y - sc.WIDTH_M / 2) - p.lane_half_width_m
-        e_d = le.evidence_index(dy0, dbn.GRID.dy0_mess)
-        e_v = le.evidence_index(np.asarray(rows.cut_vy_mps), dbn.GRID.v_mess)
-        post, d_at, v_at = _filter(e_d, e_v, p)
+        post, d_at, v_at = _filter(*dbn.evidence(p, cut_y, sc.WIDTH_M, rows.cut_vy_mps), p)
         parts.append(dict(
             cut_x=np.asarray(rows.cut_x_m), cut_y=cut_y, cut_vy=np.asarray(rows.cut_vy_mps),
             active=active, post=np.asarray(post), dy0_at=np.asarray(d_at),
@@ -85,18 +82,8 @@ def track(frame: pd.DataFrame, chunk: int = 1024) -> Track:
 def _filter(e_dy0, e_v, p: dbn.DBNParams):
     """The DBN's window filter over every step: posteriors and their places."""
     c, sup = dbn.network(p)
-
-    def one(e_d, e_v):
-        def body(w, xs):
-            started, ed, ev = xs
-            w, _ = le.window_update(sup, c, w, started, ed, ev)
-            return w, w
-
-        started = jnp.arange(e_d.shape[0]) > 0
-        _, ws = jax.lax.scan(body, le.window_start(sup, c.le.dtype), (started, e_d, e_v))
-        return ws.belief, ws.dy0_at, ws.v_at
-
-    return jax.vmap(one)(jnp.asarray(e_dy0), jnp.asarray(e_v))
+    ws = jax.vmap(lambda d, v: le.window_beliefs(sup, c, d, v))(e_dy0, e_v)
+    return ws.belief, ws.dy0_at, ws.v_at
 
 
 def p_le(t: Track, p: dbn.DBNParams):
@@ -212,12 +199,8 @@ def objective(t: Track, p: dbn.DBNParams, tau: float, comfort: float = 0.01,
 def agreement(t: Track, hard_crash: np.ndarray, p: dbn.DBNParams, taus,
               protocol: str = "full") -> pd.DataFrame:
     """Share of cases where the relaxed crash (> 0.5) equals the hard simulator's."""
-    rows = []
-    for tau in taus:
-        soft = np.asarray(run(t, p, float(tau), protocol).crash)
-        rows.append({"tau": tau, "agreement": float(np.mean((soft > 0.5) == hard_crash)),
-                     "mean_abs_diff": float(np.mean(np.abs(soft - hard_crash)))})
-    return pd.DataFrame(rows)
+    return _agreement({tau: np.asarray(run(t, p, float(tau), protocol).crash) for tau in taus},
+                      hard_crash)
 
 
 def agreement_on(cases: pd.DataFrame, p: dbn.DBNParams, taus, protocol: str = "full",
@@ -227,15 +210,16 @@ def agreement_on(cases: pd.DataFrame, p: dbn.DBNParams, taus, protocol: str = "f
     from . import api
 
     hard = api.sweep(models=["DBN"], cases=cases, params={"DBN": p}, protocol=protocol)
-    hard = hard["crash"].to_numpy()
     soft = {tau: [] for tau in taus}
     for lo in range(0, len(cases), chunk):
         t = track(cases.iloc[lo:lo + chunk])
         for tau in taus:
             soft[tau].append(np.asarray(run(t, p, float(tau), protocol).crash))
-    rows = []
-    for tau in taus:
-        x = np.concatenate(soft[tau])
-        rows.append({"tau": tau, "agreement": float(np.mean((x > 0.5) == hard)),
-                     "mean_abs_diff": float(np.mean(np.abs(x - hard)))})
-    return pd.DataFrame(rows)
+    return _agreement({tau: np.concatenate(x) for tau, x in soft.items()},
+                      hard["crash"].to_numpy())
+
+
+def _agreement(soft: dict, hard: np.ndarray) -> pd.DataFrame:
+    return pd.DataFrame([{"tau": tau, "agreement": float(np.mean((x > 0.5) == hard)),
+                          "mean_abs_diff": float(np.mean(np.abs(x - hard)))}
+                         for tau, x in soft.items()])

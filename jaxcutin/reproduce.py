@@ -73,15 +73,20 @@ def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
                 pd.concat(speed, ignore_index=True))
 
 
+def pair(results: pd.DataFrame, ego: float, cut: float, model: str | None = None):
+    """The rows of one (ego, cut-in) speed pair, of one model if given."""
+    rows = (results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)
+    return results[rows if model is None else rows & (results["model"] == model)]
+
+
 def pick_speed_case(results: pd.DataFrame) -> dict:
     """The 70/10 case for the speed-profile figure, of those where CC_human_driver crashes
     and the DBN does not (``jrc``): the one where the DBN reacts earliest before
     CC_human_driver; where the DBN reacts in none of them (its case ended before it
     braked), the one with the lateral speed nearest 1 m/s and the smallest gap."""
     ego, cut = DBN_VS_CC_PAIR
-    pair = results[(results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)]
-    cc = pair[pair["model"] == "CC_human_driver"].set_index(["long_dist", "lat_vel"])
-    ours = pair[pair["model"] == "DBN"].set_index(["long_dist", "lat_vel"])
+    cc = pair(results, ego, cut, "CC_human_driver").set_index(["long_dist", "lat_vel"])
+    ours = pair(results, ego, cut, "DBN").set_index(["long_dist", "lat_vel"])
     avoided = cc["crash"] & ~ours["crash"]
     if not avoided.any():
         raise RuntimeError("no 70/10 case where CC_human_driver crashes and the DBN does not")
@@ -99,7 +104,7 @@ def pick_speed_case(results: pd.DataFrame) -> dict:
 def avoided_without_braking(results: pd.DataFrame, ego=None, cut=None) -> tuple[int, int]:
     """``(crashes of CC_human_driver the DBN avoids, of which the DBN never braked)``."""
     if ego is not None:
-        results = results[(results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)]
+        results = pair(results, ego, cut)
     cc = results[results["model"] == "CC_human_driver"].reset_index(drop=True)
     ours = results[results["model"] == "DBN"].reset_index(drop=True)
     avoided = cc["crash"] & ~ours["crash"]
@@ -125,7 +130,7 @@ def crash_percentage(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
 
 
 def _pair_stats(res: pd.DataFrame, model: str, ego: float, cut: float) -> tuple:
-    g = res[(res["model"] == model) & (res["ego_kmh"] == ego) & (res["cut_in_kmh"] == cut)]
+    g = pair(res, ego, cut, model)
     n = int(g["crash"].sum())
     return n, 100 * n / len(g), float(g.loc[~g["crash"], "min_ttc"].mean())
 

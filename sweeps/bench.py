@@ -6,6 +6,7 @@
     python sweeps/bench.py --agreement     # float32 against float64, case by case
     python sweeps/bench.py --scenario cut_out       # or car_following: its grid, its models
     python sweeps/bench.py --models DBN --dbn-params p.json   # e.g. {"slices": 15, ...}
+    python sweeps/bench.py --reproduce 3   # the whole `jaxcutin reproduce` command
 
 Steady state is the median of ``--runs`` executions of the compiled scan (compile
 excluded). Case-steps count the scan's steps: every case runs the batch's full
@@ -95,6 +96,20 @@ def bench_cli(models: str, repeats: int, scen: str = "cut_in") -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def bench_reproduce(repeats: int) -> pd.DataFrame:
+    """Wall time and peak memory of the whole ``jaxcutin reproduce`` command."""
+    rows = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as out:
+            cmd = [sys.executable, "-m", "jaxcutin", "reproduce", "--out", out + "/paper"]
+            t = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True)
+            rows.append({"wall_s": time.perf_counter() - t,
+                         "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+                         / 1024})
+    return pd.DataFrame(rows)
+
+
 def agreement(models) -> pd.DataFrame:
     a = jaxcutin.sweep(models=models, dtype="float64")
     b = jaxcutin.sweep(models=models, dtype="float32")
@@ -125,7 +140,15 @@ def main() -> None:
     ap.add_argument("--cli-repeats", type=int, default=3)
     ap.add_argument("--agreement", action="store_true", help="float32 against float64")
     ap.add_argument("--dbn-params", help="JSON file of DBN parameters (e.g. slices 15)")
+    ap.add_argument("--reproduce", type=int, default=0, metavar="N",
+                    help="only time `jaxcutin reproduce` end to end, N times")
     a = ap.parse_args()
+    if a.reproduce:
+        r = bench_reproduce(a.reproduce)
+        print(f"`jaxcutin reproduce` x{a.reproduce}: wall median {r['wall_s'].median():.1f} s "
+              f"(min {r['wall_s'].min():.1f}, max {r['wall_s'].max():.1f}), peak RSS "
+              f"{r['peak_rss_mb'].max():.0f} MB")
+        return
     if a.runs < 1:
         ap.error("--runs must be >= 1")
     models = api.scenario_models(a.scenario, a.models)

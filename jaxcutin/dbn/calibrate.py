@@ -60,11 +60,10 @@ def label_samples(lat_vels=LAT_VELS, horizon_s: float = HORIZON_S,
     label = np.zeros((len(cases), n), bool)
     keep = np.zeros_like(label)
     for i, g in steps.groupby("case"):
-        dy0 = g["cut_y_m"].to_numpy() - scenario.WIDTH_M / 2 - p.lane_half_width_m
-        m = len(dy0)
-        inside = dy0 < 0
-        d = np.asarray(le.evidence_index(dy0, dbn.GRID.dy0_mess))
-        v = np.asarray(le.evidence_index(g["cut_vy_mps"].to_numpy(), dbn.GRID.v_mess))
+        cut_y, cut_vy = g["cut_y_m"].to_numpy(), g["cut_vy_mps"].to_numpy()
+        m = len(cut_y)
+        inside = dbn.lane_offset_m(p, cut_y, scenario.WIDTH_M) < 0
+        d, v = (np.asarray(e) for e in dbn.evidence(p, cut_y, scenario.WIDTH_M, cut_vy))
         e_d[i], e_v[i] = d[-1], v[-1]  # padding after the end: later slices only
         e_d[i, :m], e_v[i, :m] = d, v
         ahead = np.array([inside[j:j + k + 1].any() for j in range(m)])

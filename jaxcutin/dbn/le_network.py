@@ -320,14 +320,20 @@ def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=
     return p
 
 
-def window_sequence(s: Support, c: LECpts, e_dy0, e_v, factors=None):
-    """:func:`filter_sequence` on the moving window: P(LE) per slice."""
+def window_beliefs(s: Support, c: LECpts, e_dy0, e_v) -> WindowBelief:
+    """The window filter's belief after every slice, stacked along the first axis."""
     e_dy0, e_v = jnp.asarray(e_dy0), jnp.asarray(e_v)
-    w0, p0 = window_step(s, c, None, e_dy0[0], e_v[0], factors)
 
     def body(w, xs):
-        w, p = window_step(s, c, w, *xs, factors)
-        return w, p
+        w, _ = window_update(s, c, w, *xs)
+        return w, w
 
-    _, p = jax.lax.scan(body, w0, (e_dy0[1:], e_v[1:]))
-    return jnp.concatenate([p0[None], p])
+    started = jnp.arange(e_dy0.shape[0]) > 0
+    _, ws = jax.lax.scan(body, window_start(s, c.le.dtype), (started, e_dy0, e_v))
+    return ws
+
+
+def window_sequence(s: Support, c: LECpts, e_dy0, e_v, factors=None):
+    """:func:`filter_sequence` on the moving window: P(LE) per slice."""
+    ws = window_beliefs(s, c, e_dy0, e_v)
+    return jax.vmap(lambda w: window_le(s, c, w.dy0_at, w.v_at, w.belief, factors))(ws)

@@ -124,17 +124,23 @@ def init(p: DBNParams) -> DBNState:
     )
 
 
-def lane_offset_m(p: DBNParams, o: Obs):
+def lane_offset_m(p: DBNParams, cut_y_m, cut_width_m):
     """``dy0``: the cut-in car's near edge to the ego lane's boundary (> 0 outside)."""
-    return (o.cut_y_m - o.cut_width_m / 2) - p.lane_half_width_m
+    return (cut_y_m - cut_width_m / 2) - p.lane_half_width_m
+
+
+def evidence(p: DBNParams, cut_y_m, cut_width_m, cut_vy_mps):
+    """The measured nodes' states ``(dy0, V)`` for the cut-in car's lateral position and
+    speed (the simulator's exact values, read into the nearest bin)."""
+    return (le.evidence_index(lane_offset_m(p, cut_y_m, cut_width_m), GRID.dy0_mess),
+            le.evidence_index(cut_vy_mps, GRID.v_mess))
 
 
 def _filter(p: DBNParams, s: DBNState, o: Obs) -> DBNState:
     c, sup = network(p)
     dtype = s.belief.dtype  # the sweep's (float32 runs keep float32 tables)
     c = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, c)
-    e_d = le.evidence_index(lane_offset_m(p, o), GRID.dy0_mess)
-    e_v = le.evidence_index(o.cut_vy_mps, GRID.v_mess)
+    e_d, e_v = evidence(p, o.cut_y_m, o.cut_width_m, o.cut_vy_mps)
     if p.slices:
         last_d = jnp.concatenate([s.last_dy0[1:], e_d[None]])
         last_v = jnp.concatenate([s.last_v[1:], e_v[None]])
