@@ -34,6 +34,17 @@ PAPER_AVOIDANCE = {70: (80.0, 95.4, 3.00, 1.00), 90: (79.5, 94.5, 2.80, 0.87),
                    110: (78.0, 96.7, 2.00, 0.96), 130: (77.0, 96.0, 1.10, 0.58)}
 
 
+# The paper's printed "TTC Improvement by DBN (s)" column (not in paper_tables.csv; it
+# differs from the difference of the printed average TTCs by up to 0.01 s)
+PAPER_TTC_IMPROVEMENT = {
+    ("FSM", 90): -0.01, ("CC_human_driver", 90): 0.58, ("RSS", 90): -0.26, ("Reg157", 90): 0.53,
+    ("FSM", 130): -0.09, ("CC_human_driver", 130): -0.07, ("RSS", 130): -0.20,
+    ("Reg157", 130): -0.22,
+    ("FSM", 30): 1.00, ("CC_human_driver", 30): 2.68, ("RSS", 30): 1.26, ("Reg157", 30): 2.58,
+    ("FSM", 60): -0.05, ("CC_human_driver", 60): 0.31, ("RSS", 60): -0.04, ("Reg157", 60): 0.51,
+}
+
+
 def _r(x: float) -> float:
     """Rounded to the paper's two decimals (and no ``-0.0``)."""
     return round(float(x), 2) + 0.0
@@ -145,12 +156,11 @@ def critical_scenarios(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
     for protocol, res in results.items():
         for rng, ego, cut in CRITICAL:
             dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
-            paper_dbn_ttc = float(ref.loc[("DBN", ego, cut), "avg_ttc_s"])
             for model in MODELS:
                 n, pct, ttc = _pair_stats(res, model, ego, cut)
                 p = ref.loc[(model, ego, cut)]
                 gain = None if model == "DBN" else _r(dbn_ttc - ttc)
-                paper_gain = None if model == "DBN" else _r(paper_dbn_ttc - p["avg_ttc_s"])
+                paper_gain = PAPER_TTC_IMPROVEMENT.get((model, ego))
                 rows.append({
                     "protocol": protocol, "speed_range": rng, "model": model, "ego_kmh": ego,
                     "cut_in_kmh": cut, "crashes": n, "crash_pct": _r(pct),
@@ -345,7 +355,8 @@ One marker per model and crash case, side by side within each grid cell.
 ## 6. Crash percentage by model
 
 {table("crash_percentage", "jrc")}
-Our baselines equal the paper to every printed digit; the DBN is the paper's model
+Our baselines equal the paper to every printed digit (one cell of the critical-scenario
+table differs: FSM's average TTC at 60/10); the DBN is the paper's model
 rebuilt from its text ({jrc[("DBN", "low")]:.2f} / {jrc[("DBN", "high")]:.2f} % against
 6.81 / 9.22 %; the README says what the paper leaves open). Under `full`:
 
