@@ -9,10 +9,10 @@ from ._config import configure_jax, configure_xla_flags
 configure_xla_flags()
 configure_jax()
 
-from . import lane, models, scenario, simulate  # noqa: E402
+from . import engine, models, paper, scenarios  # noqa: E402
 from .api import crash_table, lane_trace, summary, sweep, trace, traces  # noqa: E402
 from .tuning import tune  # noqa: E402
 
 __version__ = "0.1.0"
-__all__ = ["crash_table", "lane", "lane_trace", "models", "scenario", "simulate", "summary",
+__all__ = ["crash_table", "engine", "lane_trace", "models", "paper", "scenarios", "summary",
            "sweep", "trace", "traces", "tune"]

@@ -13,9 +13,9 @@ import time
 import pandas as pd
 
 from . import api as sw
-from . import io, lane, simulate
+from . import io, scenarios
 from . import models as model_registry
-from . import scenario as sc
+from .models import params as model_params
 
 
 class UsageError(ValueError):
@@ -35,15 +35,14 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sweep", help="run the reference grids (or a file of cases) for models")
     s.add_argument("--scenario", default="cut_in",
-                   help="cut_in (default), cut_out or car_following")
+                   help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
     s.add_argument("--range", dest="speed_range", default="all",
                    help="cut_in grid: low (15,930 cases), high (14,040) or all")
     s.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' "
-                        f"({', '.join(model_registry.REGISTRY)}); default: all five for "
-                        "cut_in, FSM,CC_human_driver,RSS for cut_out and car_following")
-    s.add_argument("--dbn-params", help="JSON file of DBN parameters (threshold, s_v, m_v, s_o, "
-                                        "m_o; optional: the other DBNParams fields, cc)")
+                        f"({', '.join(model_registry.names())}); default: every model the "
+                        "scenario supports")
+    _params_flags(s)
     s.add_argument("--cases", help="CSV of cases instead of a grid; writes "
                                    "OUT/cases_results.csv. Columns: cut_in: ego_kmh, cut_in_kmh,"
                                    " long_dist, lat_vel; cut_out: velocity, front_distance, "
@@ -75,8 +74,9 @@ def _parser() -> argparse.ArgumentParser:
 
     o = sub.add_parser("one-case", help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
-                   help="cut_in (default), cut_out or car_following")
-    o.add_argument("--model", required=True)
+                   help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
+    o.add_argument("--model", required=True,
+                   help=f"one of {', '.join(model_registry.names())}")
     o.add_argument("--ego-speed", type=float, required=True,
                    help="ego speed, km/h (cut_out, car_following: both cars' speed)")
     o.add_argument("--cut-in-speed", type=float, help="cut_in: cut-in speed, km/h")
@@ -89,10 +89,19 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--max-deceleration", type=float,
                    help="car_following: the leader's deceleration, g")
     o.add_argument("--protocol", default="jrc", help="cut_in: jrc (default) or full")
-    o.add_argument("--dbn-params", help="--model DBN: JSON file of its parameters")
+    _params_flags(o)
     o.add_argument("--out", help="write the per-step trace to this CSV file")
     o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     return p
+
+
+def _params_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", action="append", default=[], metavar="MODEL=FILE.json",
+                   help="a model's parameters from a JSON object of its params fields "
+                        "(repeatable; fields not given keep the literature defaults)")
+    p.add_argument("--dbn-params", metavar="FILE.json",
+                   help="the same as --params DBN=FILE.json (required keys threshold, s_v, "
+                        "m_v, s_o, m_o; optional: the other DBNParams fields, cc)")
 
 
 def _read_cases(path: str) -> pd.DataFrame:
@@ -119,43 +128,48 @@ def _print_table(results: pd.DataFrame) -> None:
     print(table.to_string())
 
 
-def _dbn_params(path: str | None, names: list[str]) -> dict:
-    """``{"DBN": params}`` from a ``--dbn-params`` file (checked), or ``{}``."""
-    if path is None:
-        return {}
-    if "DBN" not in names:
-        raise ValueError(f"--dbn-params is for the DBN, which is not among the models "
-                         f"({', '.join(names)})")
-    from .models import dbn
-
-    return {"DBN": dbn.load_params(path)}
+def _model_params(a: argparse.Namespace, names: list[str]) -> dict:
+    """``{model: params}`` from ``--params MODEL=FILE`` and ``--dbn-params`` (checked)."""
+    given = [(item, "--params") for item in a.params]
+    if a.dbn_params is not None:
+        given.append((f"DBN={a.dbn_params}", "--dbn-params"))
+    out = {}
+    for item, flag in given:
+        name, sep, path = item.partition("=")
+        if flag == "--params" and (not sep or not name or not path):
+            raise ValueError(f"--params takes MODEL=FILE.json, got {item!r}")
+        model = model_registry.get(name)
+        if name not in names:
+            what = "--dbn-params is for the DBN, which is" if flag == "--dbn-params" else \
+                f"--params {name}=...: {name} is"
+            raise ValueError(f"{what} not among the models ({', '.join(names)})")
+        if name in out:
+            raise ValueError(f"{flag}: parameters for {name} given twice")
+        out[name] = model_params.load(model, path, flag)
+    return out
 
 
 def cmd_sweep(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     try:
-        sw.check_scenario(a.scenario)
-        ranges = sc.speed_ranges(a.speed_range)
-        if a.scenario != "cut_in" and a.speed_range != "all":
+        scn = sw.check_scenario(a.scenario)
+        if len(scn.grids) == 1 and a.speed_range != "all":
             raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
+        ranges = scn.grid_names(a.speed_range)
         names = sw.scenario_models(a.scenario, None if a.models is None else a.models)
         sw.check_dtype(a.dtype)
-        simulate.check_protocol(a.protocol)
-        if a.scenario != "cut_in" and a.protocol != "jrc":
-            raise ValueError(f"--protocol full is for cut_in only; {a.scenario} cases end as "
-                             "JRC-FSM ends them")
-        cases = None
-        if a.cases:
-            raw = _read_cases(a.cases)
-            cases = (sc.validate_cases(raw) if a.scenario == "cut_in"
-                     else lane.validate_cases(a.scenario, raw))
-        params = _dbn_params(a.dbn_params, names)
+        if a.protocol not in scn.protocols:
+            raise ValueError(f"--protocol {a.protocol} is for cut_in only; {a.scenario} cases "
+                             "end as JRC-FSM ends them")
+        sw.check_protocol(a.protocol, a.scenario)
+        cases = scn.validate(_read_cases(a.cases)) if a.cases else None
+        params = _model_params(a, names)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
         raise UsageError(str(e)) from None
 
     what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
-            else "+".join(ranges) if a.scenario == "cut_in" else "the reference grid")
+            else "+".join(ranges) if len(scn.grids) > 1 else "the reference grid")
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
     results = sw.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
@@ -234,115 +248,61 @@ def cmd_tune(a: argparse.Namespace) -> int:
     return 0
 
 
-ONE_CASE_ARGS = {
-    "cut_in": {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
-               "long_dist": "--front-distance", "lat_vel": "--lateral-speed"},
-    "cut_out": {"velocity": "--ego-speed", "front_distance": "--front-distance",
-                "lateral_velocities": "--lateral-speed"},
-    "car_following": {"velocity": "--ego-speed", "max_deceleration": "--max-deceleration"},
-}
+FLAG_VALUES = ("ego_speed", "cut_in_speed", "front_distance", "lateral_speed",
+               "max_deceleration")
 
 
-def _one_case_values(a: argparse.Namespace) -> dict:
-    given = {"--ego-speed": a.ego_speed, "--cut-in-speed": a.cut_in_speed,
-             "--front-distance": a.front_distance, "--lateral-speed": a.lateral_speed,
-             "--max-deceleration": a.max_deceleration}
-    wanted = ONE_CASE_ARGS[a.scenario]
+def _one_case_values(a: argparse.Namespace, scn) -> dict:
+    given = {f"--{k.replace('_', '-')}": getattr(a, k) for k in FLAG_VALUES}
+    wanted = scn.one_case_flags
     missing = [flag for flag in wanted.values() if given[flag] is None]
     if missing:
         raise ValueError(f"{a.scenario} needs {', '.join(missing)}")
     extra = [f for f, v in given.items() if v is not None and f not in wanted.values()]
     if extra:
         raise ValueError(f"{', '.join(extra)} do(es) not apply to {a.scenario}")
-    values = {col: given[flag] for col, flag in wanted.items()}
-    if a.scenario == "cut_out":  # JRC-FSM's sign: the car moves out towards -y
-        values["lateral_velocities"] = -values["lateral_velocities"]
-    return values
+    return scn.from_flags({col: given[flag] for col, flag in wanted.items()})
 
 
-def _flag_message(msg: str, scenario: str) -> str:
-    for name, flag in ONE_CASE_ARGS[scenario].items():
+def _flag_message(msg: str, scn) -> str:
+    for name, flag in scn.one_case_flags.items():
         msg = msg.replace(name, f"{flag} ({name})")
     return msg.replace("; row 0 has", "; got")
 
 
 def cmd_one_case(a: argparse.Namespace) -> int:
     try:
-        sw.check_scenario(a.scenario)
+        scn = sw.check_scenario(a.scenario)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    try:
         sw.scenario_models(a.scenario, [a.model])
         sw.check_dtype(a.dtype)
-        simulate.check_protocol(a.protocol)
-        if a.scenario != "cut_in" and a.protocol != "jrc":
-            raise ValueError(f"--protocol full is for cut_in only, not {a.scenario}")
-        values = _one_case_values(a)
-        if a.scenario == "cut_in":
-            sc.validate_one(**values)
-        else:
-            lane.validate_cases(a.scenario, pd.DataFrame({k: [v] for k, v in values.items()}))
+        if a.protocol not in scn.protocols:
+            raise ValueError(f"--protocol {a.protocol} is for cut_in only, not {a.scenario}")
+        sw.check_protocol(a.protocol, a.scenario)
+        values = _one_case_values(a, scn)
+        scn.validate(pd.DataFrame({k: [v] for k, v in values.items()}))
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
-        raise UsageError(_flag_message(str(e), a.scenario)) from None
+        raise UsageError(_flag_message(str(e), scn)) from None
     try:
-        params = _dbn_params(a.dbn_params, [a.model]).get(a.model)
+        params = _model_params(a, [a.model]).get(a.model)
     except ValueError as e:
         raise UsageError(str(e)) from None
 
-    if a.scenario != "cut_in":
-        return _lane_one_case(a, values, out)
-    df, outcome = sw.trace(a.model, a.ego_speed, a.cut_in_speed, a.front_distance,
-                           a.lateral_speed, params=params, dtype=a.dtype, protocol=a.protocol)
-    print(f"model {a.model}: ego {a.ego_speed:g} km/h, cut-in {a.cut_in_speed:g} km/h, "
-          f"gap {a.front_distance:g} m, lateral {a.lateral_speed:g} m/s")
-    crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"
-    print(f"crash: {crash}")
-    print(f"minTTC: {outcome['min_ttc']:.3f} s")
-    fu = outcome["first_unsafe_s"]
-    print("first unsafe step: " + ("never" if pd.isna(fu) else f"t = {fu:.1f} s"))
-    print(f"peak deceleration: {outcome['peak_decel_mps2']:.2f} m/s^2, "
-          f"peak jerk: {outcome['peak_jerk_mps3']:.2f} m/s^3")
-    if a.model == "FSM":
-        print(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
-    if a.model == "DBN":
-        _explain_dbn(df, params)
-    print(f"steps run: {int(df['active'].sum())} of {len(df) - 1}")
-    return _write_trace(df, out)
-
-
-def _explain_dbn(df: pd.DataFrame, params) -> None:
-    """Why the DBN braked when it did: its nodes at the first unsafe step."""
-    from .models import dbn
-
-    threshold = (params or dbn.DBNParams()).threshold
-    run = df[df["active"]]
-    le_on = run[run["p_le"] >= threshold]
-    print("P(LE) first >= threshold {:g}: {}".format(
-        threshold, "never" if le_on.empty else f"t = {le_on['time_s'].iloc[0]:.1f} s "
-        f"(P(LE) = {le_on['p_le'].iloc[0]:.3f})"))
-    unsafe = run[~run["safe"]]
-    if unsafe.empty:
-        return
-    r = unsafe.iloc[0]
-    why = "no lateral clearance (Safe_lat false)" if not r["safe_lat"] else (
-        f"P(LE) = {r['p_le']:.3f} >= {threshold:g} and the ego not predicted ahead")
-    print(f"first unsafe at t = {r['time_s']:.1f} s: {why}, TTC not above the critical "
-          "(Safe false); trace columns p_le, safe_lat, safe_long, predicted_ahead, "
-          "lateral_danger, safe")
-
-
-def _lane_one_case(a: argparse.Namespace, values: dict, out) -> int:
-    df, outcome = sw.lane_trace(a.scenario, a.model, dtype=a.dtype, **values)
-    desc = ", ".join(f"{k} {v:g}" for k, v in values.items())
-    print(f"model {a.model}, {a.scenario}: {desc}")
-    print(f"initial gap (the model's own): {outcome['initial_distance']:.2f} m")
-    print(f"crash: {'yes' if outcome['crash'] else 'no'}")
-    if a.scenario == "cut_out":
-        hit = "yes" if outcome["crash_front"] else "no"
-        print(f"the car moving out hit the stopped car: {hit}")
-    elif outcome["crash"]:
-        print(f"speed difference at the crash: {outcome['speed_difference']:.2f} m/s")
-    if a.model == "FSM":
-        print(f"PFS {outcome['pfs']:.3f}, CFS {outcome['cfs']:.3f}")
-    print(f"steps run: {len(df)} of {lane.LOOP_STEPS}")
+    model = model_registry.get(a.model)
+    df, outcomes = sw.traces(a.model, pd.DataFrame({k: [v] for k, v in values.items()}),
+                             params=params, dtype=a.dtype, protocol=a.protocol,
+                             scenario=a.scenario)
+    df, outcome = df.drop(columns="case"), outcomes.iloc[0].to_dict()
+    print(scn.case_line(a.model, values))
+    for line in scn.describe(model, outcome):
+        print(line)
+    if model.describe_trace is not None:
+        for line in model.describe_trace(df, params or model.params_cls()):
+            print(line)
+    print(f"steps run: {int(df['active'].sum())} of {scn.steps_of(df)}")
     return _write_trace(df, out)
 
 

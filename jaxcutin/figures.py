@@ -12,13 +12,28 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import reproduce as rp
+from . import models as model_registry
+from . import paper
+from .api import pair
 from .io import replace_atomic
 from .models import dbn
 
-COLOURS = {"FSM": "tab:blue", "RSS": "tab:green", "CC_human_driver": "tab:red",
-           "Reg157": "tab:purple", "DBN": "black"}
-MARKERS = {"FSM": "o", "RSS": "s", "CC_human_driver": "^", "Reg157": "D", "DBN": "x"}
+# colours for models that declare none (plugins), in turn
+SPARE_COLOURS = ("tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def style(model: str) -> tuple[str, str]:
+    """``(colour, marker)`` of a model in every figure: its own, or a spare colour."""
+    m = model_registry.get(model)
+    if m.colour:
+        return m.colour, m.marker
+    spare = [n for n in model_registry.names() if not model_registry.get(n).colour]
+    return SPARE_COLOURS[spare.index(model) % len(SPARE_COLOURS)], m.marker
+
+
+def models_of(results: pd.DataFrame) -> list[str]:
+    """The models of a frame, in its order (the paper's five first, then plugins)."""
+    return list(results["model"].unique())
 
 
 def _plt():
@@ -41,8 +56,8 @@ def _save(fig, path: Path) -> Path:
 def ttc_map_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
     """Per model: ``(minTTC matrix lat_vel x long_dist with NaN at crashes, crash cases)``."""
     out = {}
-    for model in rp.MODELS:
-        g = rp.pair(results, ego, cut, model)
+    for model in models_of(results):
+        g = pair(results, ego, cut, model)
         ttc = g.assign(ttc=g["min_ttc"].where(~g["crash"])).pivot_table(
             index="lat_vel", columns="long_dist", values="ttc", dropna=False)
         out[model] = (ttc, g.loc[g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True))
@@ -52,7 +67,9 @@ def ttc_map_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
 def ttc_maps(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
     plt = _plt()
     data = ttc_map_data(results, ego, cut)
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8.2), constrained_layout=True)
+    nrow = -(-len(data) // 3)
+    fig, axes = plt.subplots(nrow, 3, figsize=(15, 4.1 * nrow), squeeze=False,
+                             constrained_layout=True)
     image = None
     for ax, (model, (ttc, crashes)) in zip(axes.flat, data.items(), strict=False):
         x, y = ttc.columns.to_numpy(), ttc.index.to_numpy()
@@ -63,7 +80,8 @@ def ttc_maps(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
         ax.set_title(f"{model}: {len(crashes)} crashes", fontsize=11)
         ax.set_xlabel("initial distance (m)")
         ax.set_ylabel("lateral speed (m/s)")
-    axes.flat[-1].set_visible(False)
+    for ax in list(axes.flat)[len(data):]:
+        ax.set_visible(False)
     fig.colorbar(image, ax=axes, shrink=0.7, label="minTTC (s); x: crash")
     fig.suptitle(f"minTTC and crashes (x) at ego {ego:g} km/h, cut-in {cut:g} km/h "
                  "(protocol jrc)", fontsize=13)
@@ -74,9 +92,9 @@ def ttc_maps(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
 
 def crash_points_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
     """Per model: its crash cases ``(long_dist, lat_vel)``."""
-    return {m: rp.pair(results, ego, cut, m).loc[
+    return {m: pair(results, ego, cut, m).loc[
         lambda g: g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True)
-        for m in rp.MODELS}
+        for m in models_of(results)}
 
 
 def crash_points(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
@@ -85,10 +103,11 @@ def crash_points(results: pd.DataFrame, path: Path, ego: float, cut: float) -> P
     fig, ax = plt.subplots(figsize=(13, 6.5), constrained_layout=True)
     step_x = np.diff(np.unique(results["long_dist"]))[0]
     for k, (model, pts) in enumerate(data.items()):
-        dx = (k - 2) * step_x / 6  # side by side within a cell
-        ax.scatter(pts["long_dist"] + dx, pts["lat_vel"], marker=MARKERS[model], s=16,
-                   c=COLOURS[model], label=f"{model} ({len(pts)} crashes)",
-                   linewidths=0.8 if MARKERS[model] == "x" else 0)
+        dx = (k - (len(data) - 1) / 2) * step_x / (len(data) + 1)  # side by side in a cell
+        colour, marker = style(model)
+        ax.scatter(pts["long_dist"] + dx, pts["lat_vel"], marker=marker, s=16,
+                   c=colour, label=f"{model} ({len(pts)} crashes)",
+                   linewidths=0.8 if marker == "x" else 0)
     ax.set_xlabel("initial distance (m)")
     ax.set_ylabel("lateral speed (m/s)")
     ax.set_title(f"Crashes of every model at ego {ego:g} km/h, cut-in {cut:g} km/h "
@@ -106,8 +125,8 @@ CATEGORIES = ("neither", "both crash", "avoided by the DBN", "added by the DBN")
 def dbn_vs_cc_data(results: pd.DataFrame, ego: float, cut: float) -> pd.DataFrame:
     """Per case: ``long_dist, lat_vel, category`` (index into :data:`CATEGORIES`)."""
     keys = ["long_dist", "lat_vel"]
-    cc = rp.pair(results, ego, cut, "CC_human_driver").set_index(keys)
-    ours = rp.pair(results, ego, cut, "DBN").set_index(keys)["crash"]
+    cc = pair(results, ego, cut, "CC_human_driver").set_index(keys)
+    ours = pair(results, ego, cut, "DBN").set_index(keys)["crash"]
     cc = cc["crash"].reindex(ours.index)
     cat = np.select([cc & ours, cc & ~ours, ~cc & ours], [1, 2, 3], 0)
     return pd.DataFrame({"category": cat}, index=ours.index).reset_index()
@@ -152,12 +171,12 @@ def speed_profiles(steps: pd.DataFrame, case: dict, path: Path) -> Path:
             g = steps[(steps["model"] == model) & (steps["protocol"] == protocol)
                       & steps["active"]]
             crash = "crash" if g["crash_after"].any() else "no crash"
-            ax.plot(g["time_s"], g["ego_v_mps"] * 3.6, color=COLOURS[model], ls=ls,
+            ax.plot(g["time_s"], g["ego_v_mps"] * 3.6, color=style(model)[0], ls=ls,
                     lw=2 if protocol == "jrc" else 1.2,
                     label=f"{model}, {protocol}: {crash}, {g['time_s'].iloc[-1]:.1f} s run")
             unsafe = g[~g["safe"]]
             if not unsafe.empty and protocol == "full":
-                ax.axvline(unsafe["time_s"].iloc[0], color=COLOURS[model], ls=":", lw=1)
+                ax.axvline(unsafe["time_s"].iloc[0], color=style(model)[0], ls=":", lw=1)
     ax.axhline(case["cut_in_kmh"], color="tab:orange", ls="-.", lw=1, label="cut-in speed")
     ax.set_xlim(0, 10)
     ax.set_xlabel("time (s); dotted: first unsafe step (full)")
@@ -175,11 +194,11 @@ def profiles(steps: pd.DataFrame, path: Path, case: dict, t_max: float = 8.0) ->
     fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True, constrained_layout=True)
     cols = [("ego_v_mps", 3.6, "speed (km/h)"), ("decel_mps2", 1.0, "deceleration (m/s²)"),
             ("jerk_mps3", 1.0, "jerk (m/s³)")]
-    for model in rp.MODELS:
+    for model in models_of(steps):
         g = steps[(steps["model"] == model) & steps["active"] & (steps["time_s"] <= t_max)]
         crash = " (crash)" if g["crash_after"].any() else ""
         for ax, (col, scale, _) in zip(axes, cols, strict=True):
-            ax.plot(g["time_s"], g[col] * scale, color=COLOURS[model], lw=1.2,
+            ax.plot(g["time_s"], g[col] * scale, color=style(model)[0], lw=1.2,
                     label=model + crash)
     for ax, (_, _, label) in zip(axes, cols, strict=True):
         ax.set_ylabel(label)
@@ -201,7 +220,7 @@ def p_le(steps: pd.DataFrame, path: Path, case: dict, t_max: float = 8.0) -> Pat
     for model in ("DBN", "CC_human_driver"):
         m = steps[(steps["model"] == model) & steps["active"] & ~steps["safe"]]
         if not m.empty:
-            ax.axvline(m["time_s"].iloc[0], color=COLOURS[model], ls=":",
+            ax.axvline(m["time_s"].iloc[0], color=style(model)[0], ls=":",
                        label=f"{model}: first unsafe step")
     ax.set_yscale("log")
     ax.set_ylim(1e-5, 1.5)
@@ -230,11 +249,12 @@ def crash_by_speed(results: dict, path: Path) -> Path:
     d = crash_by_speed_data(results)
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True, constrained_layout=True)
     for ax, protocol in zip(axes, results, strict=True):
-        for model in rp.MODELS:
+        for model in models_of(d):
             g = d[(d["protocol"] == protocol) & (d["model"] == model)].sort_values("ego_kmh")
+            colour, marker = style(model)
             for rng, part in g.groupby(g["ego_kmh"] >= 70):  # the two grids, not joined
-                ax.plot(part["ego_kmh"], part["crash_pct"], marker=MARKERS[model],
-                        color=COLOURS[model], label=model if not rng else None)
+                ax.plot(part["ego_kmh"], part["crash_pct"], marker=marker,
+                        color=colour, label=model if not rng else None)
         ax.axvline(65, color="grey", lw=0.8, ls=":")
         ax.text(0.98, 0.02, "low grid | high grid (not joined: other cut-in speeds)",
                 transform=ax.transAxes, ha="right", fontsize=8, color="grey")
@@ -250,14 +270,14 @@ def draw_all(runs, out: Path) -> dict:
     """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts)."""
     jrc = runs.results["jrc"]
     figs = {
-        "ttc_maps": ttc_maps(jrc, out / "fig_ttc_maps_110_10.png", *rp.TTC_MAP_PAIR),
-        "all_crashes": crash_points(jrc, out / "fig_crashes_90_10.png", *rp.ALL_CRASHES_PAIR),
+        "ttc_maps": ttc_maps(jrc, out / "fig_ttc_maps_110_10.png", *paper.TTC_MAP_PAIR),
+        "all_crashes": crash_points(jrc, out / "fig_crashes_90_10.png", *paper.ALL_CRASHES_PAIR),
         "speed_profiles": speed_profiles(runs.speed_profiles, runs.speed_case,
                                          out / "fig_speed_dbn_vs_cc_70_10.png"),
-        "profiles": profiles(runs.profiles, out / "fig_profiles_90_10.png", rp.PROFILE_CASE),
-        "p_le": p_le(runs.profiles, out / "fig_p_le_90_10.png", rp.PROFILE_CASE),
+        "profiles": profiles(runs.profiles, out / "fig_profiles_90_10.png", paper.PROFILE_CASE),
+        "p_le": p_le(runs.profiles, out / "fig_p_le_90_10.png", paper.PROFILE_CASE),
         "crash_by_speed": crash_by_speed(runs.results, out / "fig_crash_by_ego_speed.png"),
     }
     figs["dbn_vs_cc"], figs["dbn_vs_cc_counts"] = dbn_vs_cc(
-        runs.results, out / "fig_dbn_vs_cc_70_10.png", *rp.DBN_VS_CC_PAIR)
+        runs.results, out / "fig_dbn_vs_cc_70_10.png", *paper.DBN_VS_CC_PAIR)
     return figs

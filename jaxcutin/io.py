@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
-JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC",
-               "pfs": "PFS", "cfs": "CFS"}
+from . import scenarios
 
 
 def check_out_dir(path: str | os.PathLike) -> Path:
@@ -62,47 +61,11 @@ def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Pat
     return replace_atomic(path, lambda f: df.to_csv(f, index=False, **kwargs), mode="w")
 
 
-def jrc_frames(results: pd.DataFrame):
-    """``(relative path, frame)`` per (model, grid, ego, cut-in) in JRC-FSM's layout.
-
-    ``cut_in_{low,high}_speed/{model}_{ego}_{cut}.csv`` with the reference's header
-    ``long_dist,lat_vel,Crash,Crash type,minTTC`` (``,PFS,CFS`` for FSM).
-    """
-    grid = results[results["speed_range"].isin(["low", "high"])]
-    keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
-    for (model, rng, ego, cut), g in grid.groupby(keys, sort=False):
-        cols = ["long_dist", "lat_vel", "crash", "crash_type", "min_ttc"]
-        if model == "FSM":
-            cols += ["pfs", "cfs"]
-        frame = g[cols].rename(columns=JRC_COLUMNS)
-        yield Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv", frame
-
-
-LANE_JRC_COLUMNS = {
-    "cut_out": ["velocity", "front_distance", "lateral_velocities", "Crash", "Crash_front",
-                "initial_distance", "PFS", "CFS"],
-    "car_following": ["max_deceleration", "velocity", "Crash", "initial_distance",
-                      "speed_difference", "CFS", "PFS"],
-}
-
-
-def lane_frames(results: pd.DataFrame, scenario: str):
-    """``(relative path, frame)`` per model: ``{scenario}/{model}_{scenario}.csv``.
-
-    Columns as JRC-FSM writes them (``PFS``/``CFS`` for FSM only).
-    """
-    names = {"crash": "Crash", "crash_front": "Crash_front", "pfs": "PFS", "cfs": "CFS"}
-    for model, g in results.groupby("model", sort=False):
-        cols = [c for c in LANE_JRC_COLUMNS[scenario] if model == "FSM" or c not in ("PFS", "CFS")]
-        frame = g.rename(columns=names)[cols]
-        yield Path(scenario) / f"{model}_{scenario}.csv", frame
-
-
 def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in") -> int:
-    """Write every reference-layout file of ``results`` under ``out``; return how many."""
-    frames = jrc_frames(results) if scenario == "cut_in" else lane_frames(results, scenario)
+    """Write every reference-layout file of ``results`` under ``out`` (the scenario's
+    ``jrc_frames``); return how many."""
     n = 0
-    for rel, frame in frames:
+    for rel, frame in scenarios.get(scenario).jrc_frames(results):
         write_csv_atomic(frame, out / rel)
         n += 1
     return n

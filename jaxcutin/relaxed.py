@@ -32,10 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from . import scenario as sc
-from . import simulate as hard
-from .dbn import le_network as le
+from . import api
+from .lateral_evidence import le_network as le
 from .models import dbn
+from .scenarios import cut_in as sc
 
 
 class Track(NamedTuple):
@@ -64,15 +64,16 @@ def track(frame: pd.DataFrame, chunk: int = 1024) -> Track:
     for lo in range(0, len(frame), chunk):
         part = frame.iloc[lo:lo + chunk]
         cases = sc.make_cases(part)
-        _, rows = hard.run("CC_human_driver", cases, trace=True, protocol="full")
-        active = np.asarray(rows.active)
-        cut_y = np.asarray(rows.cut_y_m)
-        post, d_at, v_at = _filter(*dbn.evidence(p, cut_y, sc.WIDTH_M, rows.cut_vy_mps), p)
+        execute, _ = api.prepare("cut_in", "CC_human_driver", part, protocol="full", trace=True)
+        _, rows = execute()
+        active = np.asarray(rows["active"])
+        cut_y = np.asarray(rows["cut_y_m"])
+        post, d_at, v_at = _filter(*dbn.evidence(p, cut_y, sc.WIDTH_M, rows["cut_vy_mps"]), p)
         parts.append(dict(
-            cut_x=np.asarray(rows.cut_x_m), cut_y=cut_y, cut_vy=np.asarray(rows.cut_vy_mps),
+            cut_x=np.asarray(rows["cut_x_m"]), cut_y=cut_y, cut_vy=np.asarray(rows["cut_vy_mps"]),
             active=active, post=np.asarray(post), dy0_at=np.asarray(d_at),
             v_at=np.asarray(v_at),
-            ego_x0=np.asarray(rows.ego_x_m)[:, 0], ego_v0=np.asarray(cases.ego_v_mps),
+            ego_x0=np.asarray(rows["ego_x_m"])[:, 0], ego_v0=np.asarray(cases.ego_v_mps),
             cut_v=np.asarray(cases.cut_v_mps), length=np.asarray(cases.length_m),
             width=np.asarray(cases.width_m), freq=np.asarray(cases.freq_hz)))
     return Track(**{k: np.concatenate([d[k] for d in parts]) for k in parts[0]})
@@ -207,8 +208,6 @@ def agreement_on(cases: pd.DataFrame, p: dbn.DBNParams, taus, protocol: str = "f
                  chunk: int = 5000) -> pd.DataFrame:
     """:func:`agreement` on any cases (an evaluation grid, say), against the hard
     simulator's DBN, in chunks of ``chunk`` cases (a track holds the filter's posteriors)."""
-    from . import api
-
     hard = api.sweep(models=["DBN"], cases=cases, params={"DBN": p}, protocol=protocol)
     soft = {tau: [] for tau in taus}
     for lo in range(0, len(cases), chunk):

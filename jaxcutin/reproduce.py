@@ -17,42 +17,14 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from . import api, io, simulate
+from . import api, io, paper
+from .api import pair
 from .models import dbn
-
-MODELS = ("FSM", "RSS", "CC_human_driver", "Reg157", "DBN")
-CRITICAL = (("high", 90, 10), ("high", 130, 10), ("low", 30, 10), ("low", 60, 10))
-AVOIDANCE_EGO_KMH = (70, 90, 110, 130)
-PROFILE_CASE = {"ego_kmh": 90.0, "cut_in_kmh": 10.0, "long_dist": 41.0, "lat_vel": 1.7}
-TTC_MAP_PAIR = (110, 10)
-ALL_CRASHES_PAIR = (90, 10)
-DBN_VS_CC_PAIR = (70, 10)
-
-# The paper's table "Comparison of Crash Avoidance Rate and Average Minimum TTC at
-# different Ego Speeds" (not in paper_tables.csv): ego km/h -> (CC %, DBN %, CC s, DBN s)
-PAPER_AVOIDANCE = {70: (80.0, 95.4, 3.00, 1.00), 90: (79.5, 94.5, 2.80, 0.87),
-                   110: (78.0, 96.7, 2.00, 0.96), 130: (77.0, 96.0, 1.10, 0.58)}
-
-
-# The paper's printed "TTC Improvement by DBN (s)" column (not in paper_tables.csv; it
-# differs from the difference of the printed average TTCs by up to 0.01 s)
-PAPER_TTC_IMPROVEMENT = {
-    ("FSM", 90): -0.01, ("CC_human_driver", 90): 0.58, ("RSS", 90): -0.26, ("Reg157", 90): 0.53,
-    ("FSM", 130): -0.09, ("CC_human_driver", 130): -0.07, ("RSS", 130): -0.20,
-    ("Reg157", 130): -0.22,
-    ("FSM", 30): 1.00, ("CC_human_driver", 30): 2.68, ("RSS", 30): 1.26, ("Reg157", 30): 2.58,
-    ("FSM", 60): -0.05, ("CC_human_driver", 60): 0.31, ("RSS", 60): -0.04, ("Reg157", 60): 0.51,
-}
 
 
 def _r(x: float) -> float:
     """Rounded to the paper's two decimals (and no ``-0.0``)."""
     return round(float(x), 2) + 0.0
-
-
-def paper_tables() -> pd.DataFrame:
-    """The paper's tables as CSV (a copy of the shared ``paper_tables.csv``)."""
-    return pd.read_csv(Path(__file__).parent / "data" / "paper_tables.csv")
 
 
 class Runs(NamedTuple):
@@ -65,15 +37,18 @@ class Runs(NamedTuple):
 def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
     """Every sweep and trace the tables and figures need, each run once."""
     results = {}
-    for protocol in simulate.PROTOCOLS:
-        progress(f"sweep: both grids, {len(MODELS)} models, protocol {protocol}")
-        results[protocol] = api.sweep(models=list(MODELS), protocol=protocol,
-                                      progress=progress)
+    # the paper's five in its order, then any other cut-in model (installed plugins)
+    models = [*paper.MODELS, *(m for m in api.scenario_models("cut_in", None)
+                               if m not in paper.MODELS)]
+    for protocol in api.PROTOCOLS:
+        progress(f"sweep: both grids, {len(models)} models, protocol {protocol}")
+        results[protocol] = api.sweep(models=models, protocol=protocol, progress=progress)
     case = pick_speed_case(results["jrc"])
-    progress(f"traces: {PROFILE_CASE} for every model; {case} for CC_human_driver and DBN")
-    cases = pd.DataFrame([PROFILE_CASE, case])
+    progress(f"traces: {paper.PROFILE_CASE} for every model; {case} for CC_human_driver "
+             "and DBN")
+    cases = pd.DataFrame([paper.PROFILE_CASE, case])
     profiles, speed = [], []
-    for model in MODELS:
+    for model in models:
         steps, _ = api.traces(model, cases)
         steps = steps.assign(model=model, protocol="jrc")
         profiles.append(steps[steps["case"] == 0])
@@ -84,18 +59,12 @@ def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
                 pd.concat(speed, ignore_index=True))
 
 
-def pair(results: pd.DataFrame, ego: float, cut: float, model: str | None = None):
-    """The rows of one (ego, cut-in) speed pair, of one model if given."""
-    rows = (results["ego_kmh"] == ego) & (results["cut_in_kmh"] == cut)
-    return results[rows if model is None else rows & (results["model"] == model)]
-
-
 def pick_speed_case(results: pd.DataFrame) -> dict:
     """The 70/10 case for the speed-profile figure, of those where CC_human_driver crashes
     and the DBN does not (``jrc``): the one where the DBN reacts earliest before
     CC_human_driver; where the DBN reacts in none of them (its case ended before it
     braked), the one with the lateral speed nearest 1 m/s and the smallest gap."""
-    ego, cut = DBN_VS_CC_PAIR
+    ego, cut = paper.DBN_VS_CC_PAIR
     cc = pair(results, ego, cut, "CC_human_driver").set_index(["long_dist", "lat_vel"])
     ours = pair(results, ego, cut, "DBN").set_index(["long_dist", "lat_vel"])
     avoided = cc["crash"] & ~ours["crash"]
@@ -124,16 +93,23 @@ def avoided_without_braking(results: pd.DataFrame, ego=None, cut=None) -> tuple[
 
 # ---- tables ------------------------------------------------------------------------------
 
-def crash_percentage(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
-    """Table "Crash Percentage by Models": model x speed range x protocol."""
+def _models(results: dict) -> list[str]:
+    """The models of a run (the paper's five first, then any plugin models)."""
+    return list(next(iter(results.values()))["model"].unique())
+
+
+def crash_percentage(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
+    """Table "Crash Percentage by Models": model x speed range x protocol (the paper's
+    numbers empty for models it does not have)."""
     rows = []
-    ref = paper[paper["table"] == "crash_percentage"].set_index(["model", "speed_range"])
+    ref = printed[printed["table"] == "crash_percentage"].set_index(["model", "speed_range"])
     for protocol, res in results.items():
         table = api.crash_table(res)
-        for model in MODELS:
+        for model in _models(results):
             for rng in ("low", "high"):
                 ours = float(table.loc[model, rng])
-                theirs = float(ref.loc[(model, rng), "crash_pct"])
+                theirs = (float(ref.loc[(model, rng), "crash_pct"]) if (model, rng) in ref.index
+                          else np.nan)
                 rows.append({"protocol": protocol, "model": model, "speed_range": rng,
                              "crash_pct": _r(ours), "paper_crash_pct": theirs,
                              "difference": _r(ours - theirs)})
@@ -146,28 +122,31 @@ def _pair_stats(res: pd.DataFrame, model: str, ego: float, cut: float) -> tuple:
     return n, 100 * n / len(g), float(g.loc[~g["crash"], "min_ttc"].mean())
 
 
-def critical_scenarios(results: dict, paper: pd.DataFrame) -> pd.DataFrame:
+def critical_scenarios(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
     """Table "Model Performance Statistics Across Some of the Critical Scenarios": crashes,
     crash %, average TTC (mean minTTC of the non-crash cases) and the TTC improvement by
     the DBN (the DBN's average TTC minus the model's), ours and the paper's."""
-    ref = paper[paper["table"] == "critical_scenarios"].set_index(
+    ref = printed[printed["table"] == "critical_scenarios"].set_index(
         ["model", "ego_kmh", "cut_in_kmh"])
+    missing = pd.Series({"crashes": np.nan, "crash_pct": np.nan, "avg_ttc_s": np.nan})
     rows = []
     for protocol, res in results.items():
-        for rng, ego, cut in CRITICAL:
+        for rng, ego, cut in paper.CRITICAL:
             dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
-            for model in MODELS:
+            for model in _models(results):
                 n, pct, ttc = _pair_stats(res, model, ego, cut)
-                p = ref.loc[(model, ego, cut)]
+                known = (model, ego, cut) in ref.index
+                p = ref.loc[(model, ego, cut)] if known else missing
                 gain = None if model == "DBN" else _r(dbn_ttc - ttc)
-                paper_gain = PAPER_TTC_IMPROVEMENT.get((model, ego))
+                paper_gain = paper.TTC_IMPROVEMENT.get((model, ego))
                 rows.append({
                     "protocol": protocol, "speed_range": rng, "model": model, "ego_kmh": ego,
                     "cut_in_kmh": cut, "crashes": n, "crash_pct": _r(pct),
                     "avg_ttc_s": _r(ttc), "ttc_improvement_by_dbn_s": gain,
-                    "paper_crashes": int(p["crashes"]), "paper_crash_pct": p["crash_pct"],
+                    "paper_crashes": int(p["crashes"]) if known else None,
+                    "paper_crash_pct": p["crash_pct"],
                     "paper_avg_ttc_s": p["avg_ttc_s"], "paper_ttc_improvement_s": paper_gain,
-                    "crashes_difference": n - int(p["crashes"]),
+                    "crashes_difference": n - int(p["crashes"]) if known else None,
                     "crash_pct_difference": _r(pct - p["crash_pct"]),
                     "avg_ttc_difference_s": _r(ttc - p["avg_ttc_s"]),
                 })
@@ -180,7 +159,7 @@ def avoidance(results: dict) -> pd.DataFrame:
     rate (100 - crash %) and the mean minTTC of the non-crash cases; the paper's beside."""
     rows = []
     for protocol, res in results.items():
-        for ego in AVOIDANCE_EGO_KMH:
+        for ego in paper.AVOIDANCE_EGO_KMH:
             g = res[res["ego_kmh"] == ego]
             stat = {}
             for model in ("CC_human_driver", "DBN"):
@@ -188,7 +167,7 @@ def avoidance(results: dict) -> pd.DataFrame:
                 stat[model] = (100 * (1 - m["crash"].mean()),
                                float(m.loc[~m["crash"], "min_ttc"].mean()))
             (cc_a, cc_t), (d_a, d_t) = stat["CC_human_driver"], stat["DBN"]
-            p = PAPER_AVOIDANCE[ego]
+            p = paper.AVOIDANCE[ego]
             rows.append({
                 "protocol": protocol, "ego_kmh": ego,
                 "cc_avoidance_pct": _r(cc_a), "dbn_avoidance_pct": _r(d_a),
@@ -223,10 +202,10 @@ TABLES = {
 }
 
 
-def tables(runs: Runs, paper: pd.DataFrame | None = None) -> dict[str, pd.DataFrame]:
-    paper = paper_tables() if paper is None else paper
-    return {"crash_percentage": crash_percentage(runs.results, paper),
-            "critical_scenarios": critical_scenarios(runs.results, paper),
+def tables(runs: Runs, printed: pd.DataFrame | None = None) -> dict[str, pd.DataFrame]:
+    printed = paper.tables() if printed is None else printed
+    return {"crash_percentage": crash_percentage(runs.results, printed),
+            "critical_scenarios": critical_scenarios(runs.results, printed),
             "crash_avoidance": avoidance(runs.results)}
 
 
@@ -283,17 +262,18 @@ def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
     dbn_full_unsafe = ended["full"].loc[~ended["full"]["safe"], "time_s"]
     dbn_full_brake = (f"its first unsafe step is at t = {dbn_full_unsafe.iloc[0]:.1f} s"
                       if not dbn_full_unsafe.empty else "it never brakes")
-    av70, nobrake70 = avoided_without_braking(runs.results["jrc"], *DBN_VS_CC_PAIR)
+    av70, nobrake70 = avoided_without_braking(runs.results["jrc"], *paper.DBN_VS_CC_PAIR)
     av_all, nobrake_all = avoided_without_braking(runs.results["jrc"])
     av_full, nobrake_full = avoided_without_braking(runs.results["full"])
     prof = runs.profiles
-    prof_crash = [m for m in MODELS if prof.loc[prof["model"] == m, "crash_after"].any()]
+    models = _models(runs.results)
+    prof_crash = [m for m in models if prof.loc[prof["model"] == m, "crash_after"].any()]
     pct = tabs["crash_percentage"]
     jrc = pct[pct["protocol"] == "jrc"].set_index(["model", "speed_range"])["crash_pct"]
     text = f"""# jaxcutin: the paper's tables and figures
 
-Made by `jaxcutin reproduce`: both cut-in grids (29,970 cases) with the five models
-FSM, RSS, CC_human_driver, Reg157 and DBN, under both protocols: `jrc` (cases end as
+Made by `jaxcutin reproduce`: both cut-in grids (29,970 cases) with the models
+{", ".join(models)}, under both protocols: `jrc` (cases end as
 JRC-FSM ends them: CC_human_driver's early stop, and the DBN's own rule) and `full`
 (no case ends before its horizon). The paper's figures are `jrc` figures. Every
 number below is what `jaxcutin sweep` gives; the tables are also in the CSV and
@@ -358,7 +338,8 @@ One marker per model and crash case, side by side within each grid cell.
 Our baselines equal the paper to every printed digit (one cell of the critical-scenario
 table differs: FSM's average TTC at 60/10); the DBN is the paper's model
 rebuilt from its text ({jrc[("DBN", "low")]:.2f} / {jrc[("DBN", "high")]:.2f} % against
-6.81 / 9.22 %; the README says what the paper leaves open). Under `full`:
+{paper.crash_pct("DBN", "low"):.2f} / {paper.crash_pct("DBN", "high"):.2f} %; the README says
+what the paper leaves open). Under `full`:
 
 {table("crash_percentage", "full")}
 ![crash % by ego speed]({figs["crash_by_speed"].name})

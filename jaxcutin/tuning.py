@@ -2,7 +2,7 @@
 
 ``objective="labels"`` is what the paper did offline: fit ``s_v, m_v, s_o, m_o`` to
 lane-change labels of its calibration scenario (100 km/h ego, 60 km/h cut-in,
-lateral speeds 0.05 .. 2.0 m/s; :mod:`jaxcutin.dbn.calibrate`), here by minimising
+lateral speeds 0.05 .. 2.0 m/s; :mod:`jaxcutin.calibration`), here by minimising
 the binary cross-entropy of the filtered ``P(LE)`` (the DBN's own forward pass)
 with ``jax.grad`` and optax's Adam; after the fit the threshold is refitted on the
 same samples (best balanced accuracy).
@@ -31,9 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from . import calibration as calibrate
 from . import io
-from .dbn import calibrate
 from .models import dbn
+from .models import params as model_params
 
 OBJECTIVES = ("labels", "crashes")
 TAU = 0.1  # the relaxed simulator's temperature for the crash objective
@@ -119,7 +120,7 @@ def tune(objective: str = "labels", steps: int = 300, lr: float = 0.05, seed: in
     import optax
 
     check_args(objective, steps, lr)
-    base = dbn.validate(start or dbn.DBNParams())
+    base = model_params.validate(start or dbn.DBNParams())
     crashes = objective == "crashes"
     x = _to_x(base, threshold=crashes)
     if seed:
@@ -157,10 +158,10 @@ def tune(objective: str = "labels", steps: int = 300, lr: float = 0.05, seed: in
     if not crashes:
         threshold, bal = calibrate.fit_threshold(samples, fitted)
         fitted = dataclasses.replace(fitted, threshold=threshold)
-    return TuneResult(dbn.validate(fitted), np.asarray(losses), start_p, bal)
+    return TuneResult(model_params.validate(fitted), np.asarray(losses), start_p, bal)
 
 
 def write_params(p: dbn.DBNParams, path) -> Path:
     """The ``--dbn-params`` JSON file (atomically)."""
-    text = json.dumps(dbn.params_to_dict(p), indent=2) + "\n"
+    text = json.dumps(model_params.to_dict(p), indent=2) + "\n"
     return io.replace_atomic(Path(path), lambda f: f.write(text), mode="w")

@@ -30,40 +30,29 @@ import numpy as np
 import pandas as pd
 
 import jaxcutin
-from jaxcutin import api, lane, scenario, simulate
-
-
-def _runner(scen: str, name: str, frame: pd.DataFrame, cases, dtype, params=None):
-    """``(runner, scan steps)`` for one model."""
-    if scen == "cut_in":
-        steps = simulate.HORIZON_SAMPLES + simulate.bucket_lead(cases.max_lead) + 1
-        return simulate.prepare(name, cases, params), steps
-    params = jaxcutin.models.get(name).params_cls()
-    gaps = lane.initial_gaps(name, params, frame["velocity"].to_numpy() / 3.6)
-    leaves = lane.make_cases(scen, frame, gaps, dtype)
-    return lane.prepare(scen, name, leaves, params), lane.LOOP_STEPS
+from jaxcutin import api, engine
 
 
 def bench_models(models, dtype: str, runs: int, speed_range: str,
                  scen: str = "cut_in", params: dict | None = None) -> pd.DataFrame:
-    np_dtype = api.check_dtype(dtype)
-    if scen == "cut_in":
-        frame = api.case_frame(speed_range)
-        cases = scenario.make_cases(frame, dtype=np_dtype)
-    else:
-        frame, cases = lane.grid_frame(scen), None
+    scn = jaxcutin.scenarios.get(scen)
+    frame = scn.case_frame(speed_range)
     n = len(frame)
     rows = []
     for name in models:
-        simulate._COMPILED.clear()
+        engine._COMPILED.clear()
         t0 = time.perf_counter()
-        execute, steps = _runner(scen, name, frame, cases, np_dtype, (params or {}).get(name))
+        execute, _ = api.prepare(scen, name, frame, (params or {}).get(name), dtype)
         compile_s = time.perf_counter() - t0
-        execute().crash.block_until_ready()  # warm-up
+        # scan steps: every case runs the batch's full horizon
+        m = jaxcutin.models.get(name)
+        cases, _ = scn.make_cases(frame, m, m.params_cls(), api.check_dtype(dtype))
+        steps = scn.n_steps(scn.static(cases))
+        execute()["crash"].block_until_ready()  # warm-up
         times = []
         for _ in range(runs):
             t = time.perf_counter()
-            execute().crash.block_until_ready()
+            execute()["crash"].block_until_ready()
             times.append(time.perf_counter() - t)
         med = float(np.median(times))
         rows.append({"model": name, "cases": n, "steps": steps, "compile_s": compile_s,
@@ -157,7 +146,8 @@ def main() -> None:
           f"python {platform.python_version()}, jax {__import__('jax').__version__}, "
           f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     pd.set_option("display.width", 160)
-    params = {"DBN": jaxcutin.models.dbn.load_params(a.dbn_params)} if a.dbn_params else {}
+    params = ({"DBN": jaxcutin.models.params.load(jaxcutin.models.get("DBN"), a.dbn_params,
+                                                  "--dbn-params")} if a.dbn_params else {})
     df = bench_models(models, a.dtype, a.runs, a.speed_range, a.scenario, params)
     what = f"range {a.speed_range}" if a.scenario == "cut_in" else "its grid"
     print(f"\n{a.scenario}, per model, {what}, {a.dtype}, median of {a.runs} runs:")

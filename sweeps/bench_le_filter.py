@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcutin  # noqa: F401  (float64)
-from jaxcutin.dbn import le_network as le
+from jaxcutin.lateral_evidence import le_network as le
 
 
 def timed(fn, *args, runs: int):

@@ -18,11 +18,11 @@ import numpy as np
 import pandas as pd
 
 import jaxcutin
-from jaxcutin import simulate
-from jaxcutin.dbn import calibrate
+from jaxcutin import api
+from jaxcutin import calibration as calibrate
 from jaxcutin.models import dbn
 
-PAPER = pd.read_csv("tests/data/paper_tables.csv")
+PAPER = jaxcutin.paper.tables()
 CRITICAL = [(90, 10), (130, 10), (30, 10), (60, 10)]
 
 
@@ -38,7 +38,8 @@ def main() -> None:
     ap.add_argument("--slices", type=int, default=0, help="0: all evidence; 15: the paper's")
     ap.add_argument("--dbn-params", help="JSON file of DBN parameters")
     a = ap.parse_args()
-    p = dbn.load_params(a.dbn_params) if a.dbn_params else dbn.DBNParams()
+    p = (jaxcutin.models.params.load(dbn.MODEL, a.dbn_params, "--dbn-params") if a.dbn_params
+         else dbn.DBNParams())
     p = dataclasses.replace(p, slices=a.slices) if a.slices else p
 
     threshold, bal = calibrate.fit_threshold()
@@ -47,7 +48,7 @@ def main() -> None:
           f"threshold {threshold:.4f}; the DBN runs with {p.threshold:g}")
 
     runs = {pr: jaxcutin.sweep(models="all", params={"DBN": p}, protocol=pr)
-            for pr in simulate.PROTOCOLS}
+            for pr in api.PROTOCOLS}
     table = pd.concat({pr: jaxcutin.crash_table(r) for pr, r in runs.items()}, axis=1)
     table[("paper", "low")] = [paper("crash_percentage", m, speed_range="low")["crash_pct"]
                                for m in table.index]

@@ -19,14 +19,14 @@ from pathlib import Path
 import pandas as pd
 
 import jaxcutin
-from jaxcutin import relaxed, simulate
+from jaxcutin import api, relaxed
 from jaxcutin import tuning as tune
 from jaxcutin.models import dbn
 
 
 def evaluate(name: str, p: dbn.DBNParams, cc: dict) -> list[dict]:
     rows = []
-    for protocol in simulate.PROTOCOLS:
+    for protocol in api.PROTOCOLS:
         res = jaxcutin.sweep(models=["DBN"], params={"DBN": p}, protocol=protocol)
         base = cc[protocol]
         added = int((res["crash"].to_numpy() & ~base["crash"].to_numpy()).sum())
@@ -60,7 +60,7 @@ def main() -> None:
                   f"{k} {getattr(r.params, k):.4g}" for k in (*tune.NAMES, "threshold")))
         fits[objective] = r.params
     cc = {pr: jaxcutin.sweep(models=["CC_human_driver"], protocol=pr)
-          for pr in simulate.PROTOCOLS}
+          for pr in api.PROTOCOLS}
     rows = [row for name, p in fits.items() for row in evaluate(name, p, cc)]
     pd.set_option("display.width", 160)
     print("\nhard simulator, both evaluation grids:")
@@ -69,11 +69,11 @@ def main() -> None:
 
 
 def agreement() -> None:
-    columns = list(jaxcutin.scenario.CASE_COLUMNS)
+    columns = list(jaxcutin.scenarios.get("cut_in").case_columns)
     grids = {"training grid": tune.training_grid(),
              "evaluation grids": jaxcutin.api.case_frame("all")[columns]}
     for name, cases in grids.items():
-        for protocol in simulate.PROTOCOLS:
+        for protocol in api.PROTOCOLS:
             table = relaxed.agreement_on(cases, dbn.DBNParams(), [0.1, 0.03, 0.01], protocol)
             print(f"\nrelaxed against hard crash outcomes, {name} ({len(cases):,} cases), "
                   f"protocol {protocol}, the paper's constants:")

@@ -29,7 +29,7 @@ def reference_traces() -> pd.DataFrame:
 
 @pytest.fixture(scope="session")
 def paper_tables() -> pd.DataFrame:
-    return pd.read_csv(DATA / "paper_tables.csv")
+    return jaxcutin.paper.tables()
 
 
 @pytest.fixture(scope="session")

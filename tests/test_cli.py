@@ -146,3 +146,45 @@ def test_plot_option_and_map_data(tmp_path, grid_results):
     assert cli.main(["sweep", "--scenario", "car_following", "--models", "RSS", "--out",
                      str(out), "--plot"]) == 0
     assert (out / "car_following_crash_map.png").stat().st_size > 10_000
+
+
+def test_params_flag_sets_any_model(tmp_path, cases_file, capsys):
+    import json
+
+    import jaxcutin
+    from jaxcutin.models import rss
+
+    p = tmp_path / "rss.json"
+    p.write_text(json.dumps({"reaction_time_s": 1.5, "mu_m": 0.5}))
+    out = tmp_path / "out"
+    assert cli.main(["sweep", "--cases", str(cases_file), "--models", "RSS,FSM",
+                     "--params", f"RSS={p}", "--out", str(out)]) == 0
+    got = pd.read_csv(out / "cases_results.csv")
+    want = jaxcutin.sweep(models=["RSS", "FSM"], cases=pd.read_csv(cases_file),
+                          params={"RSS": rss.RSSParams(reaction_time_s=1.5, mu_m=0.5)})
+    assert (got["crash"].to_numpy() == want["crash"].to_numpy()).all()
+    assert (got["min_ttc"].to_numpy() == want["min_ttc"].to_numpy()).all()
+    default = jaxcutin.sweep(models=["RSS"], cases=pd.read_csv(cases_file))
+    assert not (got.loc[got["model"] == "RSS", "min_ttc"].to_numpy()
+                == default["min_ttc"].to_numpy()).all()  # the file changed something
+
+
+@pytest.mark.parametrize("arg, content, message", [
+    ("RSSS={}", {}, "unknown model 'RSSS'"),
+    ("RSS={}", {"reaction_tme_s": 1.0}, "--params RSS ({}): file has unknown keys reaction_tme_s"),
+    ("RSS={}", {"mu_m": -1}, "--params RSS ({}): mu_m must be finite and in [0, 10], got -1"),
+    ("FSM={}", {"br_min_mps2": "4"}, "br_min_mps2 must be a number, got str"),
+    ("Reg157={}", {"reaction_time_s": 0.5}, "--params Reg157=...: Reg157 is not among the models"),
+    ("RSS", {}, "--params takes MODEL=FILE.json"),
+])
+def test_params_flag_errors_name_model_and_field(tmp_path, capsys, arg, content, message):
+    import json
+
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps(content))
+    out = tmp_path / "out"
+    code = cli.main(["sweep", "--models", "RSS,FSM", "--params", arg.format(p), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and message.format(p) in err[0], err
+    assert not out.exists()  # refused before anything was written or compiled

@@ -11,9 +11,11 @@ import pandas as pd
 import pytest
 
 import jaxcutin
-from jaxcutin import cli, scenario
-from jaxcutin.dbn import calibrate
+from jaxcutin import calibration as calibrate
+from jaxcutin import cli
 from jaxcutin.models import dbn
+from jaxcutin.models import params as model_params
+from jaxcutin.scenarios import cut_in as scenario
 
 CASES = pd.DataFrame({
     "ego_kmh": [60, 30, 90, 130, 45.5, 40], "cut_in_kmh": [10, 10, 10, 100, 12.3, 10],
@@ -136,13 +138,13 @@ def test_bad_dbn_params_name_the_field(change, message):
     d = {**GOOD, **change}
     d = {k: v for k, v in d.items() if v is not None}
     with pytest.raises(ValueError, match=message):
-        dbn.params_from_dict(d)
+        model_params.from_dict(dbn.DBNParams, d)
 
 
 def test_params_round_trip_and_api_validation():
-    p = dbn.params_from_dict({**GOOD, "slices": 15, "cc": {"critical_ttc_s": 2.5}})
+    p = model_params.from_dict(dbn.DBNParams, {**GOOD, "slices": 15, "cc": {"critical_ttc_s": 2.5}})
     assert p.slices == 15 and p.cc.critical_ttc_s == 2.5
-    assert dbn.params_from_dict(dbn.params_to_dict(p)) == p
+    assert model_params.from_dict(dbn.DBNParams, model_params.to_dict(p)) == p
     with pytest.raises(ValueError, match="threshold must be"):
         jaxcutin.sweep(models=["DBN"], cases=CASES,
                        params={"DBN": dataclasses.replace(p, threshold=-0.1)})

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 import jaxcutin
-from jaxcutin import cli, lane
+from jaxcutin import cli, scenarios
 from jaxcutin.models import cc_human_driver, fsm, rss
 
 from conftest import DATA
@@ -26,9 +26,10 @@ def scenario_results(request):
 
 
 def test_grid_sizes():
-    assert len(lane.grid_frame("cut_out")) == 13 * 30 * 15 == 5_850
-    assert len(lane.grid_frame("car_following")) == 19 * 59 == 1_121
-    assert lane.grid_frame("cut_out")["lateral_velocities"].iloc[1] == -0.30000000000000004
+    cut_out = scenarios.get("cut_out").grid_frame()
+    assert len(cut_out) == 13 * 30 * 15 == 5_850
+    assert len(scenarios.get("car_following").grid_frame()) == 19 * 59 == 1_121
+    assert cut_out["lateral_velocities"].iloc[1] == -0.30000000000000004
 
 
 def test_equal_to_reference_subsets(scenario_results):
@@ -55,7 +56,7 @@ def test_equal_to_reference_subsets(scenario_results):
 def test_models_and_columns(scenario_results):
     scenario, ours = scenario_results
     assert list(ours["model"].unique()) == LANE_MODELS
-    assert list(ours.columns) == jaxcutin.api.LANE_RESULT_COLUMNS[scenario]
+    assert list(ours.columns) == list(scenarios.get(scenario).result_columns)
     assert ours.loc[ours["model"] != "FSM", "pfs"].isna().all()
 
 
@@ -111,7 +112,7 @@ def test_invariants_and_trace_equals_sweep(scenario, case, model):
 
 
 def test_vmap_equals_loop():
-    cases = lane.grid_frame("cut_out").iloc[::487].reset_index(drop=True)
+    cases = scenarios.get("cut_out").grid_frame().iloc[::487].reset_index(drop=True)
     batch = jaxcutin.sweep(scenario="cut_out", models=["FSM"], cases=cases)
     single = pd.concat([jaxcutin.sweep(scenario="cut_out", models=["FSM"],
                                        cases=cases.iloc[[i]]) for i in range(len(cases))],
@@ -120,7 +121,7 @@ def test_vmap_equals_loop():
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match=r"model\(s\) \['Reg157'\] have no lane-scenario"):
+    with pytest.raises(ValueError, match="Reg157 has no cut_out check"):
         jaxcutin.sweep(scenario="cut_out", models=["Reg157"])
     with pytest.raises(ValueError, match=r"lateral_velocities must be finite and in \[-10, -0.05"):
         jaxcutin.sweep(scenario="cut_out", cases=pd.DataFrame(

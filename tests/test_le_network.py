@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxcutin  # noqa: F401  (float64)
-from jaxcutin.dbn import le_network as le
+from jaxcutin.lateral_evidence import le_network as le
 
 SMALL = le.LEGrid(dy0=(-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3), v=(-1.5, -0.75, 0.0, 0.2, 0.5),
                   dy0_mess=(-0.2, -0.1, 0.0, 0.1, 0.2), v_mess=(-1.0, -0.5, 0.0, 0.5))

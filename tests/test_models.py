@@ -9,9 +9,10 @@ import pandas as pd
 import pytest
 
 import jaxcutin
-from jaxcutin import models, scenario, simulate
+from jaxcutin import engine, models, scenarios
 from jaxcutin.models import cc_human_driver, fsm, reg157, rss
 from jaxcutin.models.base import BrakeState, Obs
+from jaxcutin.scenarios import cut_in as scenario
 
 from conftest import BASELINES
 
@@ -122,12 +123,14 @@ CASES = pd.DataFrame({
 @pytest.mark.parametrize("model", BASELINES)
 def test_jit_equals_no_jit(model):
     cases = scenario.make_cases(CASES.iloc[:2])
-    jitted = simulate.run(model, cases)
-    params = simulate.broadcast_params(models.get(model).params_cls(), cases.n)
+    m, scn = models.get(model), scenarios.get("cut_in")
+    jitted = engine.run(scn, m, cases)
+    params = engine.broadcast_params(m.params_cls(), cases.n)
     with jax.disable_jit():
-        plain = simulate._run(model, cases.max_lead, False, params, cases)
-    for a, b in zip(jitted, plain, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        plain = engine._run(scn, m, scn.static(cases), False, params, cases)
+    assert jitted.keys() == plain.keys()
+    for k in jitted:
+        np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(plain[k]))
 
 
 @pytest.mark.parametrize("model", BASELINES)
@@ -191,9 +194,10 @@ def test_params_are_pytrees_and_batchable():
     cases = scenario.make_cases(CASES.iloc[:2])
     # per-case parameters: a huge reaction time on the second case only
     per_case = rss.RSSParams(reaction_time_s=np.array([0.75, 0.75]))
-    a = simulate.run("RSS", cases, per_case)
-    b = simulate.run("RSS", cases)
-    np.testing.assert_array_equal(np.asarray(a.min_ttc_s), np.asarray(b.min_ttc_s))
+    scn, m = scenarios.get("cut_in"), models.get("RSS")
+    a = engine.run(scn, m, cases, per_case)
+    b = engine.run(scn, m, cases)
+    np.testing.assert_array_equal(np.asarray(a["min_ttc_s"]), np.asarray(b["min_ttc_s"]))
 
 
 def test_state_is_brake_state():

@@ -1,4 +1,4 @@
-"""The paper's baseline numbers (tests/data/paper_tables.csv) come out of ``sweep``."""
+"""The paper's baseline numbers (``jaxcutin.paper.tables()``) come out of ``sweep``."""
 
 from __future__ import annotations
 
@@ -15,10 +15,10 @@ def _printed(value: float, like: float) -> str:
     return f"{value:.2f}"
 
 
-# The one printed cell JRC-FSM's own outputs do not give: FSM's average TTC at 60/10 is
-# 2.1063 s from the reference's fixture (tests/data/cut_in_low.csv.gz) and from sweep,
-# 2.11 printed; the paper prints 2.10.
-PAPER_DIFFERS = {("FSM", 60, 10, "avg_ttc_s"): "2.11"}
+# The one printed cell JRC-FSM's own outputs do not give (paper.DIFFERS_FROM_REFERENCE):
+# FSM's average TTC at 60/10 is 2.1063 s from the reference's fixture
+# (tests/data/cut_in_low.csv.gz) and from sweep, 2.11 printed; the paper prints 2.10.
+PAPER_DIFFERS = jaxcutin.paper.DIFFERS_FROM_REFERENCE
 
 
 def test_crash_percentage_table(grid_results, paper_tables):

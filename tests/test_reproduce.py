@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib.image as mpimg
 import numpy as np
 import pandas as pd
 import pytest
 
 import jaxcutin
-from jaxcutin import cli, figures, reproduce
+from jaxcutin import cli, figures, paper, reproduce
 
 KEYS = ["model", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
 
@@ -87,7 +89,7 @@ def test_figure_data_is_the_sweep_data(swept):
     points = figures.crash_points_data(jrc, 90, 10)
     assert {m: len(p) for m, p in points.items()} == {
         m: int(jrc[(jrc["model"] == m) & (jrc["ego_kmh"] == 90)
-                   & (jrc["cut_in_kmh"] == 10)]["crash"].sum()) for m in reproduce.MODELS}
+                   & (jrc["cut_in_kmh"] == 10)]["crash"].sum()) for m in paper.MODELS}
     cat = figures.dbn_vs_cc_data(jrc, 70, 10)
     assert len(cat) == 1080
     assert (cat["category"] == 3).sum() == 0  # no crash added at 70/10
@@ -116,7 +118,9 @@ def test_reproduce_refuses_a_non_empty_out(tmp_path, capsys):
     assert "cannot be written" in capsys.readouterr().err
 
 
-def test_packaged_paper_tables_are_the_fixture():
-    from conftest import DATA
+SHARED_TABLES = Path(__file__).resolve().parents[2] / "shared" / "paper" / "paper_tables.csv"
 
-    pd.testing.assert_frame_equal(reproduce.paper_tables(), pd.read_csv(DATA / "paper_tables.csv"))
+
+@pytest.mark.skipif(not SHARED_TABLES.exists(), reason="no shared/ beside the checkout")
+def test_packaged_paper_tables_are_the_shared_ones():
+    pd.testing.assert_frame_equal(paper.tables(), pd.read_csv(SHARED_TABLES))

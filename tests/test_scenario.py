@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jaxcutin import scenario
+from jaxcutin.scenarios import cut_in as scenario
 
 
 def test_lead_in_length_is_numpy_arange_length():
@@ -36,7 +36,7 @@ def test_grids():
     with pytest.raises(ValueError, match="speed_range"):
         scenario.grid_frame("medium")
     with pytest.raises(ValueError, match="'low', 'high', 'all'"):
-        scenario.speed_ranges("fast")
+        scenario.SCENARIO.grid_names("fast")
 
 
 GOOD = {"ego_kmh": 60.0, "cut_in_kmh": 10.0, "long_dist": 20.0, "lat_vel": 1.0}

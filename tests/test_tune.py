@@ -8,10 +8,11 @@ import jax
 import numpy as np
 import pytest
 
+from jaxcutin import calibration as calibrate
 from jaxcutin import cli
 from jaxcutin import tuning as tune
-from jaxcutin.dbn import calibrate
 from jaxcutin.models import dbn
+from jaxcutin.models import params as model_params
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +78,6 @@ def test_tune_cli_writes_params_sweep_reads(tmp_path, capsys):
     d = json.loads(out.read_text())
     for key in ("threshold", "s_v", "m_v", "s_o", "m_o"):
         assert np.isfinite(d[key])
-    assert dbn.load_params(out).threshold == d["threshold"]
+    assert model_params.load(dbn.MODEL, out).threshold == d["threshold"]
     text = capsys.readouterr()
     assert "step     0  loss" in text.err and "wrote" in text.out

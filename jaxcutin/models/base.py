@@ -3,11 +3,12 @@
 A model is a :class:`SafetyModel` of pure functions on scalars of one case::
 
     init(params)                       -> state
-    check(params, state, obs)          -> (Check, state)
+    checks[scenario](params, state, obs) -> (Check, state)
     react(params, state, obs, check)   -> (v_next_mps, state)
 
-``check`` runs every step; ``react`` only counts on unsafe steps (the
-simulator selects its result only then), as in JRC-FSM's ``control``.
+``checks`` maps each scenario the model supports to its check; the check runs
+every step, ``react`` only counts on unsafe steps (the engine selects its result
+only then), as in JRC-FSM's ``control``.
 ``params`` is a frozen dataclass registered as a pytree: its leaves can be
 batched (one value per case) and differentiated.
 
@@ -19,9 +20,12 @@ they get their own helpers.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 
@@ -29,56 +33,80 @@ class Obs(NamedTuple):
     """The state a model reads at loop index ``i`` (scalars of one case).
 
     ``cut_*`` is the vehicle the ego watches: the cut-in car, or in the lane
-    scenarios the car ahead (:mod:`jaxcutin.lane`).
+    scenarios the car ahead (:mod:`jaxcutin.scenarios`).
     """
 
-    ego_x_m: Any
-    ego_y_m: Any
-    ego_v_mps: Any
-    ego_v_prev_mps: Any  # speed at i - 1 (the initial speed at i = 0, as in the reference)
-    cut_x_m: Any
-    cut_y_m: Any
-    cut_vx_mps: Any
-    cut_vy_mps: Any
-    length_m: Any  # the ego's
-    width_m: Any
-    freq_hz: Any
-    cut_length_m: Any  # the other vehicle's (JRC-FSM's stopped car is 5 m long)
-    cut_width_m: Any
+    ego_x_m: jax.Array
+    ego_y_m: jax.Array
+    ego_v_mps: jax.Array
+    # speed at i - 1 (the initial speed at i = 0, as in the reference); kept up to date
+    # only for models that declare ``reads_prev_speed``
+    ego_v_prev_mps: jax.Array
+    cut_x_m: jax.Array
+    cut_y_m: jax.Array
+    cut_vx_mps: jax.Array
+    cut_vy_mps: jax.Array
+    length_m: jax.Array  # the ego's
+    width_m: jax.Array
+    freq_hz: jax.Array
+    cut_length_m: jax.Array  # the other vehicle's (JRC-FSM's stopped car is 5 m long)
+    cut_width_m: jax.Array
 
 
 class Check(NamedTuple):
-    safe: Any  # bool
-    stop: Any  # bool: end the case after this step (CC_human_driver's large-TTC flag)
-    cfs: Any  # FSM's surrogates of this step (0 for other models)
-    pfs: Any
+    safe: jax.Array  # bool
+    stop: jax.Array  # bool: end the case after this step (CC_human_driver's large-TTC flag)
+    cfs: jax.Array  # FSM's surrogates of this step (0 for other models)
+    pfs: jax.Array
 
 
 class BrakeState(NamedTuple):
     """State of the four baseline reactions."""
 
-    decel_mps2: Any
-    rt_left_s: Any  # reaction-time counter, counts down by 1/freq per unsafe step
+    decel_mps2: jax.Array
+    rt_left_s: jax.Array  # reaction-time counter, counts down by 1/freq per unsafe step
 
 
-class SafetyModel(NamedTuple):
+CheckFn = Callable[[Any, Any, Obs], tuple[Check, Any]]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SafetyModel:
+    """A safety model: its functions, the scenarios it supports and its capabilities.
+
+    Compared and hashed by identity (a static argument of the compiled scan): make one
+    per model and register it (:func:`jaxcutin.models.register`, or the entry-point
+    group ``jaxcutin.models`` for a model in another package).
+    """
+
     name: str
     params_cls: type
     init: Callable[[Any], Any]
-    check: Callable[[Any, Any, Obs], tuple[Check, Any]]  # the cut-in check
+    checks: Mapping[str, CheckFn]  # scenario name -> the check the model uses there
     react: Callable[[Any, Any, Obs, Check], tuple[Any, Any]]
-    writes_fuzzy: bool = False  # whether PFS/CFS are model outputs (FSM)
-    stops_early: bool = False  # whether ``check`` may end a case (CC_human_driver)
-    # The lane scenarios (cut-out, car-following): the check JRC-FSM uses there and
-    # the model's own initial gap ``initial_gap_m(params, v_mps)`` (host, numpy). None
-    # where JRC-FSM defines no such comparison for the model.
-    lane_check: Callable[[Any, Any, Obs], tuple[Check, Any]] | None = None
+    writes_fuzzy: bool = False  # PFS/CFS are model outputs (FSM)
+    reads_prev_speed: bool = False  # the check reads ``Obs.ego_v_prev_mps`` (FSM)
+    stops_early: bool = False  # ``Check.stop`` may end a case (CC_human_driver, DBN)
+    # the lane scenarios' initial gap ``initial_gap_m(params, v_mps)`` (host, numpy);
+    # None where JRC-FSM defines none for the model
     initial_gap_m: Callable[[Any, Any], Any] | None = None
     batch_chunk: int = 0  # > 0: simulate the cases in chunks of this size (large states)
     # named per-step values for traces (one-case): ``explain(state) -> {column: value}``
     explain: Callable[[Any], dict] | None = None
-    # parameters from users: ``validate(params)`` returns them or raises ValueError
-    validate: Callable[[Any], Any] | None = None
+    # one-case's explanation of a trace: ``describe_trace(trace frame, params) -> lines``
+    describe_trace: Callable[[Any, Any], list[str]] | None = None
+    # parameters from users: beyond the params class's RANGES (``jaxcutin.models.params``),
+    # ``validate(params)`` returns them or raises ValueError
+    validate: Callable[..., Any] | None = None
+    colour: str | None = None  # in figures (None: the next free colour)
+    marker: str = "o"
+    source: str = ""  # where the model comes from (README's table, --help)
+
+    def __post_init__(self):
+        object.__setattr__(self, "checks", MappingProxyType(dict(self.checks)))
+
+    def __repr__(self) -> str:
+        return f"<model {self.name}>"
 
 
 def overlap(o: Obs):

@@ -18,6 +18,7 @@ clamped at 0), then the deceleration ramps by ``jerk`` to ``max_decel``.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +45,14 @@ class CCParams:
     max_decel_mps2: float = 0.774 * 9.81
     release_decel_mps2: float = 0.4
     critical_ttc_s: float = 2.0
+
+    RANGES: ClassVar[dict] = {
+        "reaction_time_s": (0.0, 10.0, True, True),
+        "jerk_mps3": (0.0, np.inf, False, False),
+        "max_decel_mps2": (0.0, 20.0, False, True),
+        "release_decel_mps2": (0.0, 20.0, True, True),
+        "critical_ttc_s": (0.0, 60.0, False, True),
+    }
 
 
 def init(p: CCParams) -> BrakeState:
@@ -84,5 +93,9 @@ def initial_gap_m(p: CCParams, v_mps):
     return 2 * np.asarray(v_mps, dtype=np.float64)
 
 
-MODEL = SafetyModel("CC_human_driver", CCParams, init, check, react, stops_early=True,
-                    lane_check=lane_check, initial_gap_m=initial_gap_m)
+MODEL = SafetyModel(
+    "CC_human_driver", CCParams, init,
+    {"cut_in": check, "cut_out": lane_check, "car_following": lane_check}, react,
+    stops_early=True, initial_gap_m=initial_gap_m, colour="tab:red", marker="^",
+    source="UN Regulation No. 157, Annex 4, Appendix 3 (JRC-FSM utility/models.py)",
+)

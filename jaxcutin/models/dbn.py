@@ -8,7 +8,7 @@ and in the README. Per step (10 Hz):
   ``y_cut - w_cut / 2 - lane_half_width`` (positive outside the ego lane), and
   its lateral speed ``V``; each read into its measured node's nearest bin;
 * ``P(LE | evidence so far)``: the exact forward filter of the LE network
-  (:mod:`jaxcutin.dbn.le_network`) on a moving window of its hidden (dy0, V)
+  (:mod:`jaxcutin.lateral_evidence.le_network`) on a moving window of its hidden (dy0, V)
   grid; the window's belief is part of the model state. ``slices = K > 0``
   filters only the last K slices instead (the paper's network has 15; K times
   the cost);
@@ -36,13 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..dbn import le_network as le
+from ..lateral_evidence import le_network as le
 from . import cc_human_driver as cc
 from .base import Check, Obs, SafetyModel, ego_ahead, lat_gap_m
 
@@ -57,7 +57,7 @@ def _static(default):
 @dataclasses.dataclass(frozen=True)
 class DBNParams:
     # P(LE) at or above which the lateral danger holds: fitted outside the evaluation
-    # grids, on the paper's calibration scenario (jaxcutin.dbn.calibrate; README)
+    # grids, on the paper's calibration scenario (jaxcutin.calibration; README)
     threshold: float = 0.063
     s_v: float = 0.062  # the paper's sigmoid constants
     m_v: float = 8.945
@@ -70,6 +70,19 @@ class DBNParams:
     v_sigma_mps: float = _static(0.025)
     v_process_sigma_mps: float = _static(0.05)
     slices: int = _static(0)  # 0: all evidence so far; K > 0: only the last K slices
+
+    # parameters files (``--params DBN=FILE``) must give these; ranges of every field
+    REQUIRED: ClassVar[tuple[str, ...]] = ("threshold", "s_v", "m_v", "s_o", "m_o")
+    RANGES: ClassVar[dict] = {
+        "threshold": (0.0, 1.0, True, True),  # a probability
+        "s_v": (0.0, np.inf, False, False),  # s / (s + exp(.)) is a probability only for s > 0
+        "s_o": (0.0, np.inf, False, False),
+        "lane_half_width_m": (0.0, 5.0, False, True),
+        "dy0_sigma_m": (0.0, 1.0, False, True),  # noise levels: positive (wider: larger window)
+        "v_sigma_mps": (0.0, 1.0, False, True),
+        "v_process_sigma_mps": (0.0, 1.0, False, True),
+        "slices": (0, 350, True, True),
+    }
 
     def le_params(self) -> le.LEParams:
         return le.LEParams(self.s_v, self.m_v, self.s_o, self.m_o, self.dy0_sigma_m,
@@ -188,110 +201,29 @@ def explain(s: DBNState) -> dict:
             "model_decel_mps2": s.brake.decel_mps2}
 
 
-# ---- parameters from users: checked before anything compiles ---------------------------
-
-REQUIRED_KEYS = ("threshold", "s_v", "m_v", "s_o", "m_o")
-# field: (low, high, low inclusive, high inclusive)
-RANGES = {
-    "threshold": (0.0, 1.0, True, True),  # a probability
-    "s_v": (0.0, np.inf, False, False),  # s / (s + exp(.)) is a probability only for s > 0
-    "m_v": (-np.inf, np.inf, False, False),
-    "s_o": (0.0, np.inf, False, False),
-    "m_o": (-np.inf, np.inf, False, False),
-    "lane_half_width_m": (0.0, 5.0, False, True),
-    "dy0_sigma_m": (0.0, 1.0, False, True),  # noise levels: positive (wider: a larger window)
-    "v_sigma_mps": (0.0, 1.0, False, True),
-    "v_process_sigma_mps": (0.0, 1.0, False, True),
-    "slices": (0, 350, True, True),
-}
-CC_RANGES = {
-    "reaction_time_s": (0.0, 10.0, True, True),
-    "jerk_mps3": (0.0, np.inf, False, False),
-    "max_decel_mps2": (0.0, 20.0, False, True),
-    "release_decel_mps2": (0.0, 20.0, True, True),
-    "critical_ttc_s": (0.0, 60.0, False, True),
-}
-
-
-def _range_text(lo, hi, lo_in, hi_in) -> str:
-    def end(x):
-        return "inf" if np.isinf(x) else f"{x:g}"
-    return f"{'[' if lo_in else '('}{end(lo)}, {end(hi)}{']' if hi_in else ')'}"
-
-
-def _checked(where: str, key: str, value, bounds, integer: bool = False):
-    lo, hi, lo_in, hi_in = bounds
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{where}{key} must be a number, got {type(value).__name__} {value!r}")
-    if integer and float(value) != int(value):
-        raise ValueError(f"{where}{key} must be a whole number, got {value!r}")
-    v = float(value)
-    ok = np.isfinite(v) and (v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi)
-    if not ok:
-        raise ValueError(f"{where}{key} must be finite and in {_range_text(*bounds)}, "
-                         f"got {value!r}")
-    return int(value) if integer else v
-
-
-def validate(p: DBNParams, where: str = "DBN parameter ") -> DBNParams:
-    """``p`` if every field is a finite number in its range; else ValueError naming it."""
-    for key, bounds in RANGES.items():
-        _checked(where, key, getattr(p, key), bounds, integer=key == "slices")
-    for key, bounds in CC_RANGES.items():
-        _checked(where, f"cc.{key}", getattr(p.cc, key), bounds)
-    return p
-
-
-def params_from_dict(d, where: str = "DBN parameter ") -> DBNParams:
-    """:class:`DBNParams` from a mapping (a ``--dbn-params`` file): the keys
-    ``threshold, s_v, m_v, s_o, m_o`` are required, the other fields and ``cc`` (an
-    object of CC_human_driver's fields) optional; unknown keys are errors."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{where.strip()}s must be a JSON object, got {type(d).__name__}")
-    missing = [k for k in REQUIRED_KEYS if k not in d]
-    if missing:
-        raise ValueError(f"{where}file is missing {', '.join(missing)} "
-                         f"(required: {', '.join(REQUIRED_KEYS)})")
-    unknown = sorted(set(d) - set(RANGES) - {"cc"})
-    if unknown:
-        raise ValueError(f"{where}file has unknown keys {unknown}; "
-                         f"allowed: {', '.join([*RANGES, 'cc'])}")
-    fields = {k: _checked(where, k, v, RANGES[k], integer=k == "slices")
-              for k, v in d.items() if k != "cc"}
-    if "cc" in d:
-        if not isinstance(d["cc"], dict):
-            raise ValueError(f"{where}cc must be an object of {', '.join(CC_RANGES)}")
-        bad = sorted(set(d["cc"]) - set(CC_RANGES))
-        if bad:
-            raise ValueError(f"{where}cc has unknown keys {bad}; allowed: {', '.join(CC_RANGES)}")
-        fields["cc"] = cc.CCParams(**{k: _checked(where, f"cc.{k}", v, CC_RANGES[k])
-                                      for k, v in d["cc"].items()})
-    return validate(DBNParams(**fields), where)
-
-
-def params_to_dict(p: DBNParams) -> dict:
-    """The mapping :func:`params_from_dict` reads (for JSON files)."""
-    return jax.tree.map(lambda v: v.item() if hasattr(v, "item") else v, dataclasses.asdict(p))
-
-
-def load_params(path) -> DBNParams:
-    """Read a ``--dbn-params`` JSON file (see :func:`params_from_dict`)."""
-    import json
-    from pathlib import Path
-
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ValueError(f"--dbn-params: cannot read {path}: {e.strerror}") from None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"--dbn-params: {path} is not valid JSON: {e}") from None
-    return params_from_dict(d, where=f"--dbn-params {path}: ")
+def describe_trace(df, p: DBNParams) -> list[str]:
+    """Why the DBN braked when it did (one-case): its nodes at the first unsafe step."""
+    run = df[df["active"]]
+    le_on = run[run["p_le"] >= p.threshold]
+    lines = ["P(LE) first >= threshold {:g}: {}".format(
+        p.threshold, "never" if le_on.empty else f"t = {le_on['time_s'].iloc[0]:.1f} s "
+        f"(P(LE) = {le_on['p_le'].iloc[0]:.3f})")]
+    unsafe = run[~run["safe"]]
+    if unsafe.empty:
+        return lines
+    r = unsafe.iloc[0]
+    why = "no lateral clearance (Safe_lat false)" if not r["safe_lat"] else (
+        f"P(LE) = {r['p_le']:.3f} >= {p.threshold:g} and the ego not predicted ahead")
+    return [*lines, f"first unsafe at t = {r['time_s']:.1f} s: {why}, TTC not above the "
+                    "critical (Safe false); trace columns p_le, safe_lat, safe_long, "
+                    "predicted_ahead, lateral_danger, safe"]
 
 
 # chunks of 1,024 cases keep the filter's window in cache (measured: 3.9 s instead of
 # 6.1 s for both grids; the baselines get slower in chunks, so they run unchunked)
-MODEL = SafetyModel("DBN", DBNParams, init, check, react, stops_early=True, batch_chunk=1024,
-                    explain=explain, validate=validate)
+MODEL = SafetyModel(
+    "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, batch_chunk=1024,
+    explain=explain, describe_trace=describe_trace, colour="black", marker="x",
+    source="the paper (shared/paper): CC_human_driver's check with a Dynamic Bayesian "
+           "Network's lateral evidence",
+)

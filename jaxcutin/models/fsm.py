@@ -21,6 +21,7 @@ react: ``reaction_time`` without braking, then the deceleration ramps by
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +54,18 @@ class FSMParams:
     lat_headway_margin_s: float = 0.1
     jerk_mps3: float = 12.65
     max_decel_mps2: float = 0.774 * 9.81
+
+    RANGES: ClassVar[dict] = {
+        "reaction_time_s": (0.0, 10.0, True, True),
+        "br_min_mps2": (0.0, 20.0, False, True),
+        "br_max_mps2": (0.0, 20.0, False, True),
+        "bl_mps2": (0.0, 20.0, False, True),
+        "margin_dist_m": (0.0, 100.0, True, True),
+        "margin_safe_dist_m": (0.0, 100.0, True, True),
+        "lat_headway_margin_s": (0.0, 10.0, True, True),
+        "jerk_mps3": (0.0, np.inf, False, False),
+        "max_decel_mps2": (0.0, 20.0, False, True),
+    }
 
 
 def pfs(dist, ur, ul, rt, br_min, br_max, bl, margin_dist, margin_safe_dist):
@@ -126,5 +139,10 @@ def initial_gap_m(p: FSMParams, v_mps):
             + p.margin_dist_m)
 
 
-MODEL = SafetyModel("FSM", FSMParams, init, check, react, writes_fuzzy=True,
-                    lane_check=check, initial_gap_m=initial_gap_m)
+MODEL = SafetyModel(
+    "FSM", FSMParams, init, {"cut_in": check, "cut_out": check, "car_following": check}, react,
+    writes_fuzzy=True, reads_prev_speed=True, initial_gap_m=initial_gap_m, colour="tab:blue",
+    marker="o",
+    source="Mattas et al., Accident Analysis & Prevention 148 (2020) 105794 (JRC-FSM "
+           "utility/models.py, fuzzy_functs.py)",
+)

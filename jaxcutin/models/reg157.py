@@ -14,6 +14,7 @@ deceleration state is not updated, as in the reference).
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +41,13 @@ class Reg157Params:
     lat_safe_dist_m: float = 0.5
     ttc_margin_s: float = 0.1
 
+    RANGES: ClassVar[dict] = {
+        "reaction_time_s": (0.0, 10.0, True, True),
+        "max_decel_mps2": (0.0, 20.0, False, True),
+        "lat_safe_dist_m": (0.0, 10.0, True, True),
+        "ttc_margin_s": (0.0, 10.0, True, True),
+    }
+
 
 def init(p: Reg157Params) -> BrakeState:
     return brake_init(p.reaction_time_s)
@@ -60,4 +68,7 @@ def react(p: Reg157Params, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Arr
     return jnp.where(running, o.ego_v_mps, v_brake), counted
 
 
-MODEL = SafetyModel("Reg157", Reg157Params, init, check, react)
+MODEL = SafetyModel(
+    "Reg157", Reg157Params, init, {"cut_in": check}, react, colour="tab:purple", marker="D",
+    source="UN Regulation No. 157, paragraph 5.2.5.2 (JRC-FSM utility/models.py)",
+)

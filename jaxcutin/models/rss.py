@@ -22,6 +22,7 @@ react: ``reaction_time`` without braking, then the deceleration ramps by
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +53,17 @@ class RSSParams:
     mu_m: float = 0.3
     jerk_mps3: float = 12.65
     max_decel_mps2: float = 0.774 * 9.81
+
+    RANGES: ClassVar[dict] = {
+        "reaction_time_s": (0.0, 10.0, True, True),
+        "max_accel_mps2": (0.0, 20.0, True, True),
+        "max_brake_mps2": (0.0, 20.0, False, True),
+        "cut_max_brake_mps2": (0.0, 20.0, False, True),
+        "cut_max_lat_accel_mps2": (0.0, 20.0, False, True),
+        "mu_m": (0.0, 10.0, True, True),
+        "jerk_mps3": (0.0, np.inf, False, False),
+        "max_decel_mps2": (0.0, 20.0, False, True),
+    }
 
 
 def init(p: RSSParams) -> BrakeState:
@@ -97,5 +109,9 @@ def initial_gap_m(p: RSSParams, v_mps):
             + 1 / 2 * d * rt**2)
 
 
-MODEL = SafetyModel("RSS", RSSParams, init, check, react, lane_check=check,
-                    initial_gap_m=initial_gap_m)
+MODEL = SafetyModel(
+    "RSS", RSSParams, init, {"cut_in": check, "cut_out": check, "car_following": check}, react,
+    initial_gap_m=initial_gap_m, colour="tab:green", marker="s",
+    source="Shalev-Shwartz, Shammah, Shashua, arXiv:1708.06374 (2017) (JRC-FSM "
+           "utility/models.py)",
+)

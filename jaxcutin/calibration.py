@@ -26,12 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from .. import api, scenario
-from ..models import dbn
-from . import le_network as le
+from . import api, paper
+from .lateral_evidence import le_network as le
+from .models import dbn
+from .scenarios import cut_in as scenario
 
-EGO_KMH, CUT_IN_KMH, LONG_DIST_M = 100.0, 60.0, 30.0
-LAT_VELS = tuple(round(0.05 * i, 2) for i in range(1, 41))  # 0.05 .. 2.0 m/s
+EGO_KMH, CUT_IN_KMH = paper.CALIBRATION_EGO_KMH, paper.CALIBRATION_CUT_IN_KMH
+LONG_DIST_M = 30.0  # the gap does not enter the lateral evidence
+LAT_VELS = paper.CALIBRATION_LAT_VELS  # 0.05 .. 2.0 m/s
 HORIZON_S = 2.0
 
 

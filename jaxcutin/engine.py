@@ -1,0 +1,303 @@
+"""The engine: the one step every scenario shares, the scan over time, the vmap over cases.
+
+A scenario (:mod:`jaxcutin.scenarios`) supplies what is its own: its cases, the
+other vehicles' motion, what the ego observes, when its loop ends and its outputs.
+The engine owns the rest, written once for every scenario and model:
+
+1. the scenario's :class:`Scene` at loop index ``k`` (what the model observes, and
+   whether the loop runs and the model drives the ego at this step);
+2. JRC-FSM's control law (:func:`control`): safe and never unsafe before: follow
+   the plan within +-``follow_accel / freq``; safe after an unsafe step: hold the
+   speed; unsafe: the model reacts, and the ego is unsafe for good;
+3. the latches and masks: unsafe, crash (boxes overlapping, the flag never
+   clears), the end of a case (the scenario's rule, or the model's early stop
+   where the protocol allows it);
+4. the per-step measures: minimum TTC (where the scenario measures one), PFS/CFS
+   (FSM's surrogates, folded as the scenario's reference folds them), peak
+   deceleration and jerk, the first unsafe time, the steps run;
+5. the ego's next sample: simulated, or its plan where the model does not drive it;
+6. the trace row.
+
+Every case runs the same fixed number of steps and masks freeze it after its end,
+so a batch is one ``lax.scan`` (a lead-in phase first where the scenario has one,
+then the main phase), one ``vmap`` over cases (in chunks for models with a large
+state), compiled once per shape (:func:`cached_compile`).
+
+The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
+:class:`~jaxcutin.scenarios.base.Scenario` objects, not names.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .models.base import Obs, SafetyModel, overlap, py_max, py_min
+
+UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
+
+
+class Scene(NamedTuple):
+    """What a scenario gives the engine at loop index ``k`` (one case, scalars)."""
+
+    obs: Obs  # what the model reads (the other vehicle it watches, the ego)
+    active: jax.Array  # bool: the reference's loop runs this step
+    controlled: jax.Array  # bool: the model drives the ego this step (else its plan)
+    valid: jax.Array  # bool: the index exists for this case (its TTC sample counts)
+    ends: jax.Array | None  # bool: the scenario's loop ends after this step (None: never)
+    ttc_s: jax.Array | None  # the sample's TTC, where the scenario measures one
+    extra: Any  # the scenario's own values, for its advance and trace row
+
+
+class Carry(NamedTuple):
+    """The engine's state of one case between loop indices."""
+
+    ego_x_m: jax.Array  # the ego's sample at the current index (simulated, or its plan)
+    ego_v_mps: jax.Array
+    ego_v_prev_mps: jax.Array  # kept only for models that read it
+    model_state: Any
+    was_unsafe: jax.Array
+    done: jax.Array  # the case has ended (its loop stopped)
+    crash: jax.Array
+    cfs: jax.Array  # FSM's surrogates, folded by the scenario's rule
+    pfs: jax.Array
+    min_ttc_s: jax.Array | None  # None where the scenario measures no TTC
+    decel_prev_mps2: jax.Array
+    peak_decel_mps2: jax.Array
+    peak_jerk_mps3: jax.Array
+    first_unsafe_s: jax.Array
+    steps: jax.Array
+    world: Any  # the scenario's own state (other vehicles, plan sums, its outputs)
+
+
+def compute_once(tree, one):
+    """Mark values for XLA to compute once per step and store.
+
+    XLA's CPU fusion copies cheap element-wise producers into every consumer, so a
+    value read by several outputs (the other car's state, the model's verdict, the
+    new speed) would be recomputed by each. A division is "expensive" to XLA and is
+    never duplicated; dividing by a per-case array of ones is exact, so the value
+    is unchanged and computed once. Measured: 2.5x faster steady state (4.4 s ->
+    1.7 s for the four models on both grids, before the lead-in split).
+    """
+
+    def mark(x):
+        if x.dtype == jnp.bool_:
+            return (jnp.where(x, 1.0, 0.0).astype(one.dtype) / one) != 0
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return x / one.astype(x.dtype)
+        return x
+
+    return jax.tree.map(mark, tree)
+
+
+def control(model: SafetyModel, check, params, o: Obs, model_state, was_unsafe, v_plan_next,
+            follow_accel, one):
+    """JRC-FSM's ``control`` for one step: ``(check result, next speed, next model state)``.
+
+    Safe and never unsafe before: follow the plan within +-``follow_accel / freq``;
+    safe after an earlier unsafe step: hold the speed; unsafe: the model reacts
+    (only then does its reaction state advance).
+    """
+    chk, state_checked = compute_once(check(params, model_state, o), one)
+    v_react, state_reacted = model.react(params, state_checked, o, chk)
+    v = o.ego_v_mps
+    step_a = follow_accel / o.freq_hz
+    v_follow = py_max(py_min(v_plan_next, v + step_a), v - step_a)
+    v_next = jnp.where(chk.safe, jnp.where(was_unsafe, v, v_follow), v_react)
+    state = jax.tree.map(lambda a, b: jnp.where(chk.safe, a, b), state_checked, state_reacted)
+    return chk, v_next, state
+
+
+def _select(mask, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
+
+
+def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
+    """Loop index ``k`` of one case: the scene at ``k`` and the control step ``k -> k+1``.
+
+    ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None.
+    """
+    scene = scn.observe(c, carry, k, lead)
+    o, active, ctl = scene.obs, scene.active, scene.controlled
+    min_ttc = carry.min_ttc_s
+    if scene.ttc_s is not None:
+        min_ttc = jnp.where(scene.valid, jnp.fmin(carry.min_ttc_s, scene.ttc_s), min_ttc)
+
+    v = carry.ego_v_mps
+    chk, v_next, state_next = control(
+        model, model.checks[scn.name], params, o, carry.model_state, carry.was_unsafe,
+        c.ego_v_mps, c.follow_accel_mps2, c.one,
+    )
+    state_next = _select(ctl, state_next, carry.model_state)
+    v_next, state_next = compute_once((v_next, state_next), c.one)
+    hit = ctl & overlap(o)
+    unsafe_now = ctl & ~chk.safe
+    stop_now = ctl & chk.stop & c.stop_ok if model.stops_early else jnp.zeros_like(active)
+    keep = ctl & ~stop_now  # the reference breaks before taking the step's maxima
+    if model.writes_fuzzy:
+        cfs, pfs = scn.fold_surrogates(carry, scene, chk, keep)
+    else:
+        cfs, pfs = carry.cfs, carry.pfs
+
+    world, plan = scn.advance(c, carry, scene, hit, k, lead, model)
+    ego_x_next = carry.ego_x_m + v_next / c.freq_hz
+    ego_v_next = v_next
+    if plan is not None:  # where the model does not drive, the ego follows its plan
+        ego_x_next = jnp.where(ctl, ego_x_next, plan[0])
+        ego_v_next = jnp.where(ctl, v_next, plan[1])
+    decel = (v - v_next) * c.freq_hz
+    jerk = jnp.abs(decel - carry.decel_prev_mps2) * c.freq_hz
+    t_s = k.astype(v.dtype) / c.freq_hz
+    done = carry.done | stop_now if model.stops_early else carry.done
+    if scene.ends is not None:
+        done = done | (active & scene.ends)
+
+    new = Carry(
+        ego_x_m=ego_x_next,
+        ego_v_mps=ego_v_next,
+        ego_v_prev_mps=v if model.reads_prev_speed else carry.ego_v_prev_mps,
+        model_state=state_next,
+        was_unsafe=carry.was_unsafe | unsafe_now,
+        done=done,
+        crash=carry.crash | hit,
+        cfs=cfs,
+        pfs=pfs,
+        min_ttc_s=min_ttc,
+        decel_prev_mps2=jnp.where(active, decel, carry.decel_prev_mps2),
+        peak_decel_mps2=jnp.where(active, jnp.maximum(carry.peak_decel_mps2, decel),
+                                  carry.peak_decel_mps2),
+        peak_jerk_mps3=jnp.where(active, jnp.maximum(carry.peak_jerk_mps3, jerk),
+                                 carry.peak_jerk_mps3),
+        first_unsafe_s=jnp.where(unsafe_now & ~carry.was_unsafe, t_s, carry.first_unsafe_s),
+        steps=carry.steps + active.astype(carry.steps.dtype),
+        world=world,
+    )
+    explained = dict(model.explain(state_next)) if model.explain else {}
+    base = {
+        "valid": scene.valid, "active": active, "ego_x_m": carry.ego_x_m, "ego_v_mps": v,
+        "ego_v_next_mps": new.ego_v_mps, "decel_mps2": decel,
+        "model_decel_mps2": explained.pop(
+            "model_decel_mps2", getattr(state_next, "decel_mps2", jnp.zeros_like(v))),
+        "safe": chk.safe, "safe_after": ~new.was_unsafe, "crash_after": new.crash,
+        "cfs": chk.cfs, "pfs": chk.pfs,
+    }
+    return new, {**scn.row(c, carry, new, scene, chk, base), **explained}
+
+
+def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
+    """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows."""
+    dtype = c.ego_v_mps.dtype
+    zero = jnp.zeros((), dtype)
+    ego_x0, world, n_lead, lead_xs = scn.start(c, static)
+    init = Carry(
+        ego_x_m=ego_x0, ego_v_mps=c.ego_v_mps, ego_v_prev_mps=c.ego_v_mps,
+        model_state=model.init(params), was_unsafe=jnp.array(False), done=jnp.array(False),
+        crash=jnp.array(False), cfs=zero, pfs=zero,
+        min_ttc_s=jnp.array(jnp.nan, dtype) if scn.measures_ttc else None,
+        decel_prev_mps2=zero, peak_decel_mps2=zero, peak_jerk_mps3=zero,
+        first_unsafe_s=jnp.array(jnp.nan, dtype), steps=jnp.array(0, jnp.int32), world=world,
+    )
+
+    def lead_body(carry, xs):
+        k, lead = xs
+        new, row = step(scn, model, params, c, carry, k, lead)
+        return new, (row if trace else None)
+
+    def main_body(carry, k):
+        new, row = step(scn, model, params, c, carry, k, None)
+        return new, (row if trace else None)
+
+    carry, rows = init, []
+    if n_lead:
+        carry, rows_lead = jax.lax.scan(lead_body, carry, (jnp.arange(n_lead), lead_xs))
+        rows.append(rows_lead)
+    final, rows_main = jax.lax.scan(main_body, carry,
+                                    jnp.arange(n_lead, scn.n_steps(static)), unroll=UNROLL)
+    rows.append(rows_main)
+    out = {
+        "crash": final.crash, "cfs": final.cfs, "pfs": final.pfs,
+        "peak_decel_mps2": final.peak_decel_mps2, "peak_jerk_mps3": final.peak_jerk_mps3,
+        "first_unsafe_s": final.first_unsafe_s, "steps": final.steps,
+        **({"min_ttc_s": final.min_ttc_s} if scn.measures_ttc else {}),
+        **scn.outcome(final.world),
+    }
+    if not trace:
+        return out
+    rows = rows[0] if len(rows) == 1 else jax.tree.map(lambda *r: jnp.concatenate(r), *rows)
+    return out, rows
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _run(scn, model: SafetyModel, static, trace: bool, params, cases):
+    one = partial(simulate_case, scn, model, static, trace)
+    n = jax.tree.leaves(cases)[0].shape[0]
+    if model.batch_chunk and n > model.batch_chunk:
+        # cases in chunks that stay in cache (models with a large state, the DBN)
+        return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=model.batch_chunk)
+    return jax.vmap(one)(params, cases)
+
+
+def broadcast_params(params, n: int, dtype=np.float64):
+    """Every parameter leaf as a per-case host array of shape ``(n,)``.
+
+    Per-case arrays keep divisions exact (see :mod:`jaxcutin.scenarios.cut_in`) and let
+    a sweep vary a parameter across cases.
+    """
+    return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, dtype), (n,)).copy(), params)
+
+
+_COMPILED: dict = {}
+
+
+def bucket_cases(n: int) -> int:
+    """Batch size to compile for: small batches are padded to a power of two (at least 8)."""
+    return n if n > 4096 else max(8, 1 << (n - 1).bit_length())
+
+
+def _pad(tree, n_pad: int):
+    def pad(x):
+        x = np.asarray(x)
+        return x if x.shape[0] == n_pad else np.concatenate([x, np.repeat(x[:1], n_pad - len(x))])
+
+    return jax.tree.map(pad, tree)
+
+
+def n_cases(cases) -> int:
+    return int(np.shape(jax.tree.leaves(cases)[0])[0])
+
+
+def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False):
+    """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
+
+    Parameters are broadcast to per-case arrays, small batches are padded to a bucket
+    (:func:`bucket_cases`), and the compiled program is cached by the scenario, the
+    model, the scenario's static configuration, the batch bucket, the dtype and the
+    parameter structure. The function returns the outcome arrays (a dict of ``(n,)``)
+    for the real cases only, and with ``trace`` also the rows (a dict of ``(n, steps)``).
+    """
+    params = model.params_cls() if params is None else params
+    n = n_cases(cases)
+    dtype = np.asarray(cases.freq_hz).dtype
+    n_pad = bucket_cases(n)
+    p = _pad(broadcast_params(params, n, dtype), n_pad)
+    c = _pad(cases, n_pad)
+    static = (scn, model, scn.static(cases), bool(trace))
+    key = (*static, n_pad, dtype.name, jax.tree.structure(p))
+    fn = _COMPILED.get(key)
+    if fn is None:
+        fn = _COMPILED[key] = _run.lower(*static, p, c).compile()
+
+    def execute():
+        return jax.tree.map(lambda x: x[:n], fn(p, c))
+
+    return execute
+
+
+def run(scn, model: SafetyModel, cases, params=None, trace: bool = False):
+    """Simulate every case of ``cases`` with one model: one jitted, vmapped scan."""
+    return prepare(scn, model, cases, params, trace)()

@@ -1,0 +1,190 @@
+"""What a scenario is: the small protocol every scenario module implements.
+
+A scenario owns its cases (columns, ranges, grids, the per-case leaves), the other
+vehicles' motion, what the ego observes, when its loop ends, and its outputs (result
+columns, JRC-FSM's file layout, crash-map panels). The engine
+(:mod:`jaxcutin.engine`) owns everything shared. A new scenario is one module that
+subclasses :class:`Scenario` and one ``register(...)`` line in
+:mod:`jaxcutin.scenarios`.
+
+Kernel methods (pure, scalars of one case; called inside the jitted scan):
+
+``start(c, static) -> (ego_x0_m, world, n_lead, lead_xs)``
+    the ego's first sample, the scenario's own state, and a lead-in phase (its
+    length and per-index inputs; ``0, None`` for none).
+``n_steps(static) -> int``
+    loop indices of the whole scan (lead-in included).
+``observe(c, carry, k, lead) -> Scene``
+    what the model reads at index ``k`` and the step's masks.
+``advance(c, carry, scene, hit, k, lead, model) -> (world, plan)``
+    the scenario's state at ``k + 1``; ``plan`` is the ego's ``(x, v)`` where the
+    model does not drive it, or None where the model always drives.
+``fold_surrogates(carry, scene, chk, keep) -> (cfs, pfs)``
+    how FSM's PFS/CFS of this step enter the outputs.
+``row(c, carry, new, scene, chk, base) -> dict``
+    the trace row (``base`` holds the engine's columns).
+``outcome(world) -> dict``
+    the scenario's own outputs from its final state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+# (low, high, low inclusive, high inclusive)
+Range = tuple[float, float, bool, bool]
+
+
+def interval_text(bounds: Range) -> str:
+    lo, hi, lo_in, hi_in = bounds
+
+    def end(x):
+        return "inf" if np.isinf(x) else f"{x:g}"
+
+    return f"{'[' if lo_in else '('}{end(lo)}, {end(hi)}{']' if hi_in else ')'}"
+
+
+def check_columns(df: pd.DataFrame, ranges: Mapping, units: Mapping) -> pd.DataFrame:
+    """Each column of ``ranges`` present, numeric, finite and in range; a float frame."""
+    if not isinstance(df, pd.DataFrame):
+        raise TypeError(f"cases must be a pandas DataFrame, got {type(df).__name__}")
+    names = list(ranges)
+    missing = [c for c in names if c not in df.columns]
+    if missing:
+        raise ValueError(
+            f"cases is missing column(s) {missing}; it needs {names} "
+            f"({', '.join(f'{n} in {units[n]}' for n in names)})"
+        )
+    if len(df) == 0:
+        raise ValueError("cases is empty: give at least one row")
+    out = pd.DataFrame(index=df.index)
+    for name in names:
+        col = pd.to_numeric(df[name], errors="coerce")
+        bad = col.isna() & df[name].notna()
+        if bad.any():
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise ValueError(f"{name} must be a number; row {row} has {df[name].iloc[row]!r}")
+        values = col.to_numpy(dtype=np.float64)
+        lo, hi, lo_in, hi_in = ranges[name]
+        ok = np.isfinite(values)
+        ok &= values >= lo if lo_in else values > lo
+        ok &= values <= hi if hi_in else values < hi
+        if not ok.all():
+            row = int(np.flatnonzero(~ok)[0])
+            interval = f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+            raise ValueError(
+                f"{name} must be finite and in {interval} {units[name]}; "
+                f"row {row} has {float(values[row])!r}"
+            )
+        out[name] = values
+    return out
+
+
+class Scenario:
+    """One scenario's cases, kernel parts and outputs (see the module docstring).
+
+    Instances are compared by identity (they are static arguments of the compiled
+    scan), so each module makes exactly one and registers it.
+    """
+
+    name: str = ""
+    case_columns: tuple[str, ...] = ()
+    ranges: Mapping[str, Range] = {}
+    units: Mapping[str, str] = {}
+    grids: tuple[str, ...] = ("grid",)  # the reference's grids ("low", "high" for cut-in)
+    protocols: tuple[str, ...] = ("jrc",)
+    measures_ttc: bool = False
+    result_columns: tuple[str, ...] = ()
+    horizon_steps: int = 0  # loop steps of one case (the trace's "of N")
+    # one-case's flags for each case column
+    one_case_flags: Mapping[str, str] = {}
+    # crash maps: (rows, columns) of each model's panel, and its colour-bar label
+    map_axes: tuple[str, str] = ("", "")
+    map_label: str = "crash %"
+    map_panels_per_row: int = 0  # 0: every panel in one row
+    map_annotate: bool = False  # write each cell's value (and scale the colours to the data)
+
+    def __hash__(self) -> int:
+        return id(self)
+
+    def __eq__(self, other) -> bool:
+        return self is other
+
+    def __repr__(self) -> str:
+        return f"<scenario {self.name}>"
+
+    # ---- cases (host, numpy) --------------------------------------------------------
+    def grid_frame(self, grid: str) -> pd.DataFrame:
+        raise NotImplementedError
+
+    def grid_names(self, grid: str) -> tuple[str, ...]:
+        """Expand a grid name: one of :attr:`grids`, or 'all'."""
+        if grid == "all":
+            return self.grids
+        if grid in self.grids:
+            return (grid,)
+        allowed = ", ".join(repr(g) for g in (*self.grids, "all"))
+        raise ValueError(f"speed_range must be one of {allowed}; got {grid!r}")
+
+    def case_frame(self, grid: str = "all", cases: pd.DataFrame | None = None) -> pd.DataFrame:
+        """The cases of a sweep: the reference grid(s), or validated user cases."""
+        if cases is not None:
+            return self.validate(cases).reset_index(drop=True)
+        return pd.concat([self.grid_frame(g) for g in self.grid_names(grid)], ignore_index=True)
+
+    def validate(self, df: pd.DataFrame) -> pd.DataFrame:
+        """Check user cases (columns, numbers, ranges); a float frame or ``ValueError``."""
+        return check_columns(df, self.ranges, self.units)
+
+    def supports(self, model) -> str | None:
+        """None if ``model`` can run here, else the reason it cannot (one line)."""
+        if self.name not in model.checks:
+            return f"{model.name} has no {self.name} check"
+        return None
+
+    def make_cases(self, frame: pd.DataFrame, model, params, dtype):
+        """``(cases, extra)``: the per-case leaves for ``model`` and extra result columns."""
+        raise NotImplementedError
+
+    def static(self, cases) -> object:
+        """What fixes the scan's shape for ``cases`` (hashable; part of the compile key)."""
+        return None
+
+    # ---- outputs ----------------------------------------------------------------------
+    def result_frame(self, model, frame: pd.DataFrame, extra: Mapping, out: Mapping,
+                     protocol: str) -> pd.DataFrame:
+        raise NotImplementedError
+
+    def summary(self, results: pd.DataFrame) -> pd.DataFrame:
+        raise NotImplementedError
+
+    def jrc_frames(self, results: pd.DataFrame) -> Iterator[tuple[Path, pd.DataFrame]]:
+        raise NotImplementedError
+
+    def map_data(self, results: pd.DataFrame) -> dict[tuple, pd.DataFrame]:
+        """The crash maps' matrices: ``{panel key: rows x columns of crash %}``."""
+        rows, cols = self.map_axes
+        return {(model,): g.pivot_table(index=rows, columns=cols, values="crash",
+                                        aggfunc="mean") * 100
+                for model, g in results.groupby("model", sort=False)}
+
+    # ---- one-case ---------------------------------------------------------------------
+    def from_flags(self, values: dict) -> dict:
+        """Case columns from one-case's flag values (:attr:`one_case_flags`)."""
+        return values
+
+    def case_line(self, model: str, values: Mapping) -> str:
+        """One-case's first line: the model and the case."""
+        return f"model {model}, {self.name}: " + ", ".join(f"{k} {v:g}" for k, v in values.items())
+
+    def describe(self, model, outcome: Mapping) -> list[str]:
+        """Lines one-case prints about an outcome."""
+        return [f"crash: {'yes' if outcome['crash'] else 'no'}"]
+
+    def steps_of(self, trace: pd.DataFrame) -> int:
+        """The loop steps a case can run (one-case's "steps run: N of M")."""
+        return self.horizon_steps

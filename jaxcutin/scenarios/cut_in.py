@@ -1,0 +1,512 @@
+"""The JRC-FSM cut-in scenario: its grids, cases, the cut-in car's motion, its outputs.
+
+A case is four numbers: ego speed (km/h), cut-in speed (km/h), initial gap
+``long_dist`` (m, between the cars' bumpers) and the cut-in vehicle's lateral
+speed ``lat_vel`` (m/s). The reference (ec-jrc/JRC-FSM,
+``utility/comparison_cut_in.py``) builds from them:
+
+* both cars 4.3 m long and 1.9 m wide, 10 Hz, a 350-sample planned horizon;
+* ego at x = 0, y = 0 at constant planned speed;
+* the cut-in car at x = long_dist + 4.3, y = 1.6 + 1.9 = 3.5 m, constant
+  longitudinal speed, lateral speed -lat_vel for ``int(35 // lat_vel + 1)``
+  samples and then 0;
+* a lead-in of ``len(arange(0, -lat_vel, -0.15))`` samples (the lateral
+  speed ramping up at -1.5 m/s^2) plus one sample, prepended to both cars with
+  positions extrapolated backwards, so the loop runs ``350 + lead_len`` steps.
+
+The integer parts (lead-in length, samples of lateral motion) are computed
+here on the host with numpy, exactly as the reference computes them (numpy's
+float floor division and arange length). Everything else is built inside the
+jitted scan (:mod:`jaxcutin.engine`) from the per-case leaves of
+:class:`CutInCases`.
+
+Every leaf is a per-case array, constants included: XLA rewrites a division
+by a broadcast scalar into a multiplication by its reciprocal, which changes
+the last bit; a divisor that is a real per-case array is divided exactly.
+
+The loop (JRC-FSM's ``movement.control`` for index ``i``) checks the state at ``i``,
+takes the control step, tests for a crash on the positions at ``i`` (type 1 if the
+ego is ahead, else 2; the flag never clears) and moves to ``i + 1``. The reference
+stops a case early when CC_human_driver raises its large-TTC flag (protocol
+``jrc``); after a stop the ego's samples are its original constant-speed plan, as
+the reference's preallocated arrays still hold them, and the minimum TTC (over
+all samples, as the reference computes it after its loop) reads those. Lengths
+differ per case (``350 + lead_len`` steps); the scan runs the batch's longest
+(rounded up to a bucket) and masks the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from .. import models as model_registry
+from ..engine import Scene, compute_once
+from ..models.base import Obs, lat_gap_m, py_max
+from .base import Scenario, check_columns
+
+LENGTH_M = 4.3
+WIDTH_M = 1.9
+FREQ_HZ = 10.0
+HORIZON_SAMPLES = 350
+CUT_Y0_M = 1.6 + WIDTH_M  # lateral start of the cut-in car's centre (3.5 m)
+LAT_ACCEL_MPS2 = -1.5  # lead-in ramp of the lateral speed
+FOLLOW_ACCEL_MPS2 = 1.0  # ego's +-1 m/s^2 limit while following its plan (max_a_CF)
+
+CASE_COLUMNS = ("ego_kmh", "cut_in_kmh", "long_dist", "lat_vel")
+
+# Allowed ranges of user-given cases: (low, high, low inclusive, high inclusive).
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "ego_kmh": (2.0, 250.0, True, True),
+    "cut_in_kmh": (0.0, 250.0, True, False),
+    "long_dist": (0.0, 1000.0, True, True),
+    "lat_vel": (0.0, 10.0, True, True),
+}
+UNITS = {"ego_kmh": "km/h", "cut_in_kmh": "km/h", "long_dist": "m", "lat_vel": "m/s"}
+
+SPEED_RANGES = ("low", "high")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CutInCases:
+    """Per-case scenario leaves, each an array of shape ``(n,)`` (or scalars for one case)."""
+
+    ego_v_mps: np.ndarray  # ego's planned (initial) speed
+    cut_v_mps: np.ndarray  # cut-in car's constant longitudinal speed
+    cut_x0_m: np.ndarray  # cut-in car's x at the end of the lead-in: long_dist + length
+    lat_vel_mps: np.ndarray  # lateral speed magnitude (the car moves towards -y)
+    lead_len: np.ndarray  # int: samples of np.arange(0, -lat_vel, -0.15)
+    lat_steps: np.ndarray  # int: samples with lateral speed in the 350-sample profile
+    freq_hz: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    cut_y0_m: np.ndarray
+    ramp_step_mps: np.ndarray  # lateral-speed step of the lead-in: -1.5 / freq
+    follow_accel_mps2: np.ndarray
+    one: np.ndarray  # 1.0: dividing by it marks a value for XLA to compute once (engine.py)
+    stop_ok: np.ndarray  # bool: a model may end the case early (protocol jrc; False: full)
+
+    @property
+    def n(self) -> int:
+        return int(np.shape(self.ego_v_mps)[0]) if np.ndim(self.ego_v_mps) else 1
+
+    @property
+    def max_lead(self) -> int:
+        return int(np.max(self.lead_len))
+
+
+def grid_frame(speed_range: str) -> pd.DataFrame:
+    """The reference's grid for ``speed_range`` ('low' or 'high'), in its loop order.
+
+    low: ego 10..60 km/h, cut-in ``range(10, ego, 10)``, long_dist 1..59 m, lat_vel 0..1.7 m/s.
+    high: ego 70/90/110/130 km/h, cut-in ``range(10, ego, 30)``, long_dist 1..119 m step 2.
+    Loop order: ego, cut-in, long_dist, lat_vel (innermost).
+    """
+    if speed_range == "high":
+        long_dists = np.arange(1, 120, 2)
+        ego_speeds, step = [70, 90, 110, 130], 30
+    elif speed_range == "low":
+        long_dists = np.arange(1, 60, 1)
+        ego_speeds, step = [10, 20, 30, 40, 50, 60], 10
+    else:
+        raise ValueError(f"speed_range must be one of {SPEED_RANGES}, got {speed_range!r}")
+    lat_vels = np.arange(0.0, 1.8, 0.1)  # float noise as in the reference (0.30000000000000004)
+    rows = []
+    for ego in ego_speeds:
+        for cut in range(10, ego, step):
+            d, lv = np.meshgrid(long_dists, lat_vels, indexing="ij")
+            rows.append(
+                pd.DataFrame(
+                    {
+                        "speed_range": speed_range,
+                        "ego_kmh": ego,
+                        "cut_in_kmh": cut,
+                        "long_dist": d.ravel().astype(np.int64),
+                        "lat_vel": lv.ravel(),
+                    }
+                )
+            )
+    return pd.concat(rows, ignore_index=True)
+
+
+def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
+    """Check user-given cut-in cases; return them as a float frame or raise ``ValueError``.
+
+    Each column must exist, be numeric and finite, and lie in its range
+    (:data:`RANGES`); the cut-in speed must be below the ego speed, since the
+    scenario is a slower car cutting in.
+    """
+    out = check_columns(df, RANGES, UNITS)
+    slower = out["cut_in_kmh"].to_numpy() < out["ego_kmh"].to_numpy()
+    if not slower.all():
+        row = int(np.flatnonzero(~slower)[0])
+        raise ValueError(
+            "cut_in_kmh must be below ego_kmh (the cut-in car is the slower one); "
+            f"row {row} has cut_in_kmh={float(out['cut_in_kmh'].iloc[row])!r}, "
+            f"ego_kmh={float(out['ego_kmh'].iloc[row])!r}"
+        )
+    return out
+
+
+def validate_one(**values: float) -> None:
+    """Check one case given as keyword values of :data:`CASE_COLUMNS`."""
+    validate_cases(pd.DataFrame({k: [v] for k, v in values.items()}))
+
+
+def lead_in_length(lat_vel: np.ndarray, freq_hz: float = FREQ_HZ) -> np.ndarray:
+    """``len(np.arange(0, -lat_vel, LAT_ACCEL / freq))`` for each value, vectorised.
+
+    numpy's arange has ``ceil((stop - start) / step)`` samples (none when that is <= 0).
+    """
+    step = LAT_ACCEL_MPS2 / freq_hz
+    n = np.ceil((-np.asarray(lat_vel, dtype=np.float64) - 0.0) / step)
+    return np.maximum(n, 0).astype(np.int64)
+
+
+def lateral_steps(lat_vel: np.ndarray, freq_hz: float = FREQ_HZ) -> np.ndarray:
+    """Samples of lateral motion: ``int(|freq * y0| // |lat_vel| + 1)``, 0 for no lateral speed."""
+    lv = np.abs(np.asarray(lat_vel, dtype=np.float64))
+    moving = lv != 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        steps = np.floor_divide(np.abs(freq_hz * CUT_Y0_M), np.where(moving, lv, 1.0)) + 1
+    return np.where(moving, steps, 0).astype(np.int64)
+
+
+def make_cases(df: pd.DataFrame | Mapping[str, np.ndarray], dtype=np.float64) -> CutInCases:
+    """Build the per-case leaves from columns ``ego_kmh, cut_in_kmh, long_dist, lat_vel``.
+
+    The columns are taken as they are (call :func:`validate_cases` first for user input).
+    """
+    ego_kmh = np.asarray(df["ego_kmh"], dtype=np.float64)
+    cut_kmh = np.asarray(df["cut_in_kmh"], dtype=np.float64)
+    long_dist = np.asarray(df["long_dist"], dtype=np.float64)
+    lat_vel = np.asarray(df["lat_vel"], dtype=np.float64)
+    n = ego_kmh.shape[0]
+
+    def full(value: float) -> np.ndarray:
+        return np.full(n, value, dtype=dtype)
+
+    return CutInCases(
+        ego_v_mps=(ego_kmh / 3.6).astype(dtype),
+        cut_v_mps=(cut_kmh / 3.6).astype(dtype),
+        cut_x0_m=(long_dist + LENGTH_M).astype(dtype),
+        lat_vel_mps=lat_vel.astype(dtype),
+        lead_len=lead_in_length(lat_vel).astype(np.int32),
+        lat_steps=np.minimum(lateral_steps(lat_vel), HORIZON_SAMPLES).astype(np.int32),
+        freq_hz=full(FREQ_HZ),
+        length_m=full(LENGTH_M),
+        width_m=full(WIDTH_M),
+        cut_y0_m=full(CUT_Y0_M),
+        ramp_step_mps=full(LAT_ACCEL_MPS2 / FREQ_HZ),
+        follow_accel_mps2=full(FOLLOW_ACCEL_MPS2),
+        one=full(1.0),
+        stop_ok=np.ones(n, dtype=bool),
+    )
+
+
+# ---- the kernel: the cut-in car's motion, the scene, the outputs ----------------------
+
+MAX_TTC_S = 4.0  # TTC cap of the reference's 2-D TTC
+PAST_TTC_S = 10.0  # TTC where the ego is fully past the cut-in car
+LAT_SPEED_FLOOR_MPS = 0.001  # a lateral speed of exactly 0 counts as this
+LEAD_BUCKET = 16  # lead-in lengths are rounded up to this, so few scan lengths get compiled
+
+
+def bucket_lead(max_lead: int) -> int:
+    """The scan's lead-in phase length minus one: ``max_lead`` rounded up to a bucket."""
+    return -(-(int(max_lead) + 1) // LEAD_BUCKET) * LEAD_BUCKET - 1
+
+
+class Lead(NamedTuple):
+    """Lead-in positions relative to the start state, per lead-in sample (padded)."""
+
+    ego_x_m: jax.Array
+    cut_x_m: jax.Array
+    cut_y_m: jax.Array
+
+
+class LeadSample(NamedTuple):
+    """Lead-in values at index ``k`` (cut-in position) and ``k + 1`` (the ego's plan)."""
+
+    cut_x_m: jax.Array
+    cut_y_m: jax.Array
+    ego_x_next_m: jax.Array
+
+
+class World(NamedTuple):
+    plan_sum: jax.Array  # running cumsum of the ego's planned speeds (main profile)
+    cut_sum_x: jax.Array  # running cumsums of the cut-in car's speeds (main profile)
+    cut_sum_y: jax.Array
+    crash_type: jax.Array  # 0 none, 1 the ego ahead at the first overlap, 2 behind
+
+
+def _reverse_cumsum(terms, count, size):
+    """``cumsum(terms[:count][::-1])[::-1]`` padded to ``size``, summed in the reference's order."""
+    js = jnp.arange(size)
+    masked = jnp.where(js < count, terms, jnp.zeros_like(terms))
+
+    def add(acc, t):
+        acc = acc + t
+        return acc, acc
+
+    _, out = jax.lax.scan(add, jnp.zeros_like(masked[0]), masked, reverse=True)
+    return out
+
+
+def lead_in(c: CutInCases, size: int) -> Lead:
+    """Positions of the lead-in samples before the start state (one case)."""
+    js = jnp.arange(size)
+    ones = jnp.ones(size, dtype=c.ego_v_mps.dtype)
+    lat_speed = js.astype(c.ego_v_mps.dtype) * c.ramp_step_mps
+    return Lead(
+        ego_x_m=_reverse_cumsum(-(c.ego_v_mps * ones) / c.freq_hz, c.lead_len, size),
+        cut_x_m=_reverse_cumsum(-(c.cut_v_mps * ones) / c.freq_hz, c.lead_len, size),
+        cut_y_m=_reverse_cumsum(-lat_speed / c.freq_hz, c.lead_len, size),
+    )
+
+
+def cut_in_state(c: CutInCases, lead: LeadSample | None, w: World, k):
+    """The cut-in car's sample at index ``k``: lead-in, start state, or main profile.
+
+    ``lead`` is None in the scan's second phase, where every case is past its lead-in.
+    """
+    m = k - c.lead_len - 1  # index into the 350-sample main profile
+    vy = jnp.where(m < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps))
+    x = w.cut_sum_x / c.freq_hz + c.cut_x0_m
+    y = w.cut_sum_y / c.freq_hz + c.cut_y0_m
+    if lead is None:
+        return x, y, vy
+    in_lead = k < c.lead_len
+    at_start = k == c.lead_len
+    x = jnp.where(in_lead, lead.cut_x_m + c.cut_x0_m, jnp.where(at_start, c.cut_x0_m, x))
+    y = jnp.where(in_lead, lead.cut_y_m + c.cut_y0_m, jnp.where(at_start, c.cut_y0_m, y))
+    vy = jnp.where(
+        in_lead, k.astype(c.lat_vel_mps.dtype) * c.ramp_step_mps,
+        jnp.where(at_start, -c.lat_vel_mps, vy),
+    )
+    return x, y, vy
+
+
+def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
+    """The reference's post-loop 2-D TTC of one sample (capped, with its special values)."""
+    l, w = c.length_m, c.width_m
+    headway_lat = jnp.abs(ego_y - cut_y) - w / 2 - w / 2
+    headway_lon = (cut_x - ego_x) - l / 2 - l / 2
+    rel_lon = ego_v - c.cut_v_mps
+    rel_lat = -cut_vy
+    rel_lat = jnp.where(rel_lat == 0, LAT_SPEED_FLOOR_MPS, rel_lat)
+    ttc_lon = jnp.minimum(headway_lon / rel_lon, MAX_TTC_S)
+    ttc_lon = jnp.where(rel_lon < 0, MAX_TTC_S, ttc_lon)
+    ttc_lon = jnp.where(headway_lon < -l - l, PAST_TTC_S, ttc_lon)
+    ttc_lon = jnp.where((headway_lon > -l - l) & (headway_lon <= 0), 0.0, ttc_lon)
+    ttc_lat = jnp.minimum(headway_lat / rel_lat, MAX_TTC_S)
+    ttc_lat = jnp.where(headway_lat < 0, 0.0, ttc_lat)
+    return jnp.maximum(ttc_lon, ttc_lat)
+
+
+def _dtype_name(x) -> str:
+    return np.asarray(x).dtype.name
+
+
+class CutIn(Scenario):
+    name = "cut_in"
+    case_columns = CASE_COLUMNS
+    ranges = RANGES
+    units = UNITS
+    grids = SPEED_RANGES
+    protocols = ("jrc", "full")
+    measures_ttc = True
+    horizon_steps = HORIZON_SAMPLES
+    result_columns = (
+        "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
+        "crash", "crash_type", "min_ttc", "pfs", "cfs",
+        "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
+    )
+    one_case_flags = {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
+                      "long_dist": "--front-distance", "lat_vel": "--lateral-speed"}
+    map_axes = ("cut_in_kmh", "ego_kmh")
+    map_label = "crash % over long_dist x lat_vel"
+    map_panels_per_row = 4
+    map_annotate = True
+
+    # ---- cases ------------------------------------------------------------------------
+    def grid_frame(self, grid: str) -> pd.DataFrame:
+        return grid_frame(grid)
+
+    def case_frame(self, grid: str = "all", cases: pd.DataFrame | None = None) -> pd.DataFrame:
+        if cases is not None:
+            frame = self.validate(cases).reset_index(drop=True)
+            frame.insert(0, "speed_range", "custom")
+            return frame
+        return super().case_frame(grid)
+
+    def validate(self, df: pd.DataFrame) -> pd.DataFrame:
+        return validate_cases(df)
+
+    def make_cases(self, frame, model, params, dtype):
+        return make_cases(frame, dtype=dtype), {}
+
+    def static(self, cases: CutInCases) -> int:
+        return bucket_lead(cases.max_lead)
+
+    # ---- kernel -----------------------------------------------------------------------
+    def n_steps(self, static: int) -> int:
+        return static + 1 + HORIZON_SAMPLES
+
+    def start(self, c: CutInCases, static: int):
+        # Phase 1 covers every lead-in (indices 0..max_lead), phase 2 the rest, where
+        # every case is in its main profile and the lead-in selects drop out.
+        n_lead = static + 1
+        lead = lead_in(c, n_lead)
+        zero = jnp.zeros((), c.ego_v_mps.dtype)
+        ego_x0 = jnp.where(c.lead_len > 0, lead.ego_x_m[0], zero)
+        ego_next = jnp.concatenate([lead.ego_x_m[1:], jnp.zeros((1,), zero.dtype)])
+        world = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=zero,
+                      crash_type=jnp.array(0, jnp.int32))
+        return ego_x0, world, n_lead, LeadSample(lead.cut_x_m, lead.cut_y_m, ego_next)
+
+    def observe(self, c: CutInCases, carry, k, lead):
+        n_samples = HORIZON_SAMPLES + c.lead_len + 1
+        valid = k < n_samples
+        active = (k < n_samples - 1) & ~carry.done
+        cut_x, cut_y, cut_vy = compute_once(cut_in_state(c, lead, carry.world, k), c.one)
+        ego_y = jnp.zeros_like(carry.ego_x_m)  # the ego keeps to y = 0
+        ttc = ttc_2d(c, carry.ego_x_m, carry.ego_v_mps, ego_y, cut_x, cut_y, cut_vy)
+        o = Obs(
+            ego_x_m=carry.ego_x_m, ego_y_m=ego_y, ego_v_mps=carry.ego_v_mps,
+            ego_v_prev_mps=carry.ego_v_prev_mps, cut_x_m=cut_x, cut_y_m=cut_y,
+            cut_vx_mps=c.cut_v_mps, cut_vy_mps=cut_vy, length_m=c.length_m, width_m=c.width_m,
+            freq_hz=c.freq_hz, cut_length_m=c.length_m, cut_width_m=c.width_m,
+        )
+        return Scene(obs=o, active=active, controlled=active, valid=valid, ends=None,
+                     ttc_s=ttc, extra=None)
+
+    def advance(self, c: CutInCases, carry, scene, hit, k, lead, model):
+        w = carry.world
+        crash_type = jnp.where(
+            hit & ~carry.crash, jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2),
+            w.crash_type,
+        )
+        # The next index: the simulated sample, or the ego's plan once the loop has
+        # ended (only a model that stops early ever reads the plan).
+        main = k >= c.lead_len  # index k + 1 is in the main profile
+        plan, plan_sum = None, w.plan_sum
+        if model.stops_early:
+            plan_sum = jnp.where(main, w.plan_sum + c.ego_v_mps, w.plan_sum)
+            plan_x = plan_sum / c.freq_hz
+            if lead is not None:
+                plan_x = jnp.where(
+                    k + 1 < c.lead_len,
+                    lead.ego_x_next_m,
+                    jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_x), plan_x),
+                )
+            plan = (plan_x, c.ego_v_mps)
+        lat_next = jnp.where(
+            k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
+        )
+        world = World(
+            plan_sum=plan_sum,
+            cut_sum_x=jnp.where(main, w.cut_sum_x + c.cut_v_mps, w.cut_sum_x),
+            cut_sum_y=jnp.where(main, w.cut_sum_y + lat_next, w.cut_sum_y),
+            crash_type=crash_type,
+        )
+        return world, plan
+
+    def fold_surrogates(self, carry, scene, chk, keep):
+        return (jnp.where(keep, py_max(chk.cfs, carry.cfs), carry.cfs),
+                jnp.where(keep, py_max(chk.pfs, carry.pfs), carry.pfs))
+
+    def row(self, c: CutInCases, carry, new, scene, chk, base: dict) -> dict:
+        o = scene.obs
+        order = ("valid", "active", "ego_x_m", "ego_v_mps")
+        return {
+            **{k: base[k] for k in order},
+            "cut_x_m": o.cut_x_m, "cut_y_m": o.cut_y_m, "cut_vy_mps": o.cut_vy_mps,
+            **{k: base[k] for k in ("ego_v_next_mps", "decel_mps2", "model_decel_mps2", "safe",
+                                    "safe_after", "crash_after")},
+            "ttc_s": scene.ttc_s,
+            "gap_long_m": (o.cut_x_m - carry.ego_x_m) - c.length_m / 2 - c.length_m / 2,
+            "gap_lat_m": lat_gap_m(o), "cfs": base["cfs"], "pfs": base["pfs"],
+        }
+
+    def outcome(self, world: World) -> dict:
+        return {"crash_type": world.crash_type}
+
+    # ---- outputs ----------------------------------------------------------------------
+    def result_frame(self, model, frame, extra, out, protocol) -> pd.DataFrame:
+        res = frame.copy()
+        res.insert(0, "model", model.name)
+        res.insert(1, "protocol", protocol)
+        res["crash"] = np.asarray(out["crash"])
+        res["crash_type"] = np.asarray(out["crash_type"]).astype(np.int64)
+        res["min_ttc"] = np.asarray(out["min_ttc_s"], dtype=np.float64)
+        nan = np.full(len(frame), np.nan)
+        for k in ("pfs", "cfs"):
+            res[k] = np.asarray(out[k], dtype=np.float64) if model.writes_fuzzy else nan
+        for k in ("peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s"):
+            res[k] = np.asarray(out[k], dtype=np.float64)
+        return res[list(self.result_columns)]
+
+    def summary(self, results: pd.DataFrame) -> pd.DataFrame:
+        """Per (model, protocol, range, ego, cut-in): cases, crashes, crash %, mean
+        minTTC of the non-crash cases."""
+        keys = ["model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh"]
+        g = results.groupby(keys, sort=False)
+        out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()
+        out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
+        safe = results[~results["crash"]].groupby(keys, sort=False)["min_ttc"].mean()
+        return out.merge(safe.rename("avg_min_ttc").reset_index(), on=keys, how="left")
+
+    def jrc_frames(self, results: pd.DataFrame):
+        """``cut_in_{low,high}_speed/{model}_{ego}_{cut}.csv`` with the reference's header
+        ``long_dist,lat_vel,Crash,Crash type,minTTC`` (``,PFS,CFS`` for models that
+        write them, FSM)."""
+        grid = results[results["speed_range"].isin(self.grids)]
+        keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
+        for (model, rng, ego, cut), g in grid.groupby(keys, sort=False):
+            cols = ["long_dist", "lat_vel", "crash", "crash_type", "min_ttc"]
+            if model_registry.get(model).writes_fuzzy:
+                cols += ["pfs", "cfs"]
+            frame = g[cols].rename(columns=JRC_COLUMNS)
+            yield Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv", frame
+
+    def map_data(self, results: pd.DataFrame) -> dict[tuple, pd.DataFrame]:
+        rows, cols = self.map_axes
+        return {(model, rng): g.pivot_table(index=rows, columns=cols, values="crash",
+                                            aggfunc="mean") * 100
+                for (model, rng), g in results.groupby(["model", "speed_range"], sort=False)}
+
+    def case_line(self, model: str, values) -> str:
+        return (f"model {model}: ego {values['ego_kmh']:g} km/h, cut-in "
+                f"{values['cut_in_kmh']:g} km/h, gap {values['long_dist']:g} m, lateral "
+                f"{values['lat_vel']:g} m/s")
+
+    def steps_of(self, trace: pd.DataFrame) -> int:
+        return len(trace) - 1  # the samples the reference's arrays hold, less the last
+
+    def describe(self, model, outcome) -> list[str]:
+        crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"
+        fu = outcome["first_unsafe_s"]
+        lines = [
+            f"crash: {crash}",
+            f"minTTC: {outcome['min_ttc']:.3f} s",
+            "first unsafe step: " + ("never" if pd.isna(fu) else f"t = {fu:.1f} s"),
+            f"peak deceleration: {outcome['peak_decel_mps2']:.2f} m/s^2, "
+            f"peak jerk: {outcome['peak_jerk_mps3']:.2f} m/s^3",
+        ]
+        if model.writes_fuzzy:
+            lines.append(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
+        return lines
+
+
+JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC",
+               "pfs": "PFS", "cfs": "CFS"}
+SCENARIO = CutIn()

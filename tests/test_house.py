@@ -1,0 +1,112 @@
+"""The house: no import cycles; models and scenarios enter through their registries."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import jaxcutin
+from jaxcutin import figures, models, scenarios
+from jaxcutin.models import cc_human_driver
+from jaxcutin.models.base import SafetyModel
+
+PACKAGE = Path(jaxcutin.__file__).parent
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """``module -> the jaxcutin modules it imports`` (function-level imports included)."""
+    files = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[:len(base) - node.level + 1]
+                    mod = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                targets = [f"{mod}.{a.name}" if f"{mod}.{a.name}" in files else mod
+                           for a in node.names]
+            else:
+                continue
+            deps |= {t for t in targets if t in files and t != name}
+        graph[name] = deps
+    return graph
+
+
+def test_no_import_cycle():
+    graph = import_graph()
+    assert "jaxcutin.engine" in graph and graph["jaxcutin.figures"]
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for dep in sorted(graph[node]):
+            if dep == "jaxcutin":  # the package's facade, imported by nothing inside
+                continue
+            if state.get(dep) == 1:
+                pytest.fail("import cycle: " + " -> ".join([*path, node, dep]))
+            if dep not in state:
+                visit(dep, [*path, node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [])
+
+
+def test_the_graph_sees_function_level_imports():
+    # reproduce draws the figures through a function-level import: the walk must see it
+    assert "jaxcutin.figures" in import_graph()["jaxcutin.reproduce"]
+
+
+def test_every_registered_model_declares_its_scenarios():
+    for name in models.names():
+        m = models.get(name)
+        assert set(m.checks) <= set(scenarios.REGISTRY), name
+        assert "cut_in" in m.checks
+
+
+def test_lane_scenarios_need_an_initial_gap():
+    assert scenarios.get("cut_out").supports(models.get("Reg157")) == (
+        "Reg157 has no cut_out check (JRC-FSM compares FSM, CC_human_driver, RSS there)")
+    assert scenarios.get("cut_in").supports(models.get("DBN")) is None
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SlowParams(cc_human_driver.CCParams):
+    critical_ttc_s: float = 2.5
+
+
+SIXTH = SafetyModel("Sixth", SlowParams, cc_human_driver.init, {"cut_in": cc_human_driver.check},
+                    cc_human_driver.react, stops_early=True)
+
+
+def test_a_sixth_model_reaches_sweeps_and_figures(monkeypatch):
+    monkeypatch.setitem(models.REGISTRY, "Sixth", SIXTH)
+    assert "Sixth" in jaxcutin.api.scenario_models("cut_in", None)
+    cases = jaxcutin.scenarios.get("cut_in").grid_frame("low").iloc[::97]
+    res = jaxcutin.sweep(models=["CC_human_driver", "Sixth"], cases=cases)
+    assert set(res["model"]) == {"CC_human_driver", "Sixth"}
+    res = res.assign(speed_range="low")
+    # the figures take the models and their colours from the results and the registry
+    assert list(figures.crash_points_data(res, 60, 10)) == ["CC_human_driver", "Sixth"]
+    colour, _ = figures.style("Sixth")
+    assert colour in figures.SPARE_COLOURS and colour != figures.style("CC_human_driver")[0]
+    assert np.isfinite(res["min_ttc"]).all()
