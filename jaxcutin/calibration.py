@@ -55,7 +55,7 @@ def label_samples(lat_vels=LAT_VELS, horizon_s: float = HORIZON_S,
     cases = pd.DataFrame({"ego_kmh": EGO_KMH, "cut_in_kmh": CUT_IN_KMH,
                           "long_dist": LONG_DIST_M, "lat_vel": list(lat_vels)})
     steps, _ = api.traces("CC_human_driver", cases, protocol="full")
-    k = int(round(horizon_s * 10))
+    k = int(round(horizon_s * scenario.FREQ_HZ))  # steps in the label's horizon
     n = int(steps.groupby("case").size().max())
     e_d = np.zeros((len(cases), n), np.int32)
     e_v = np.zeros_like(e_d)

@@ -12,8 +12,7 @@ import time
 
 import pandas as pd
 
-from . import api as sw
-from . import io, scenarios
+from . import api, io, scenarios
 from . import models as model_registry
 from .models import params as model_params
 
@@ -122,7 +121,7 @@ def _print_table(results: pd.DataFrame) -> None:
         print(f"Crash % by model ({results.attrs.get('scenario', '')}):")
         print(table.round(2).to_string())
         return
-    table = sw.crash_table(results).round(2)
+    table = api.crash_table(results).round(2)
     table.columns.name = None
     print("Crash % by model and speed range:")
     print(table.to_string())
@@ -152,16 +151,16 @@ def _model_params(a: argparse.Namespace, names: list[str]) -> dict:
 def cmd_sweep(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     try:
-        scn = sw.check_scenario(a.scenario)
+        scn = api.check_scenario(a.scenario)
         if len(scn.grids) == 1 and a.speed_range != "all":
             raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
         ranges = scn.grid_names(a.speed_range)
-        names = sw.scenario_models(a.scenario, None if a.models is None else a.models)
-        sw.check_dtype(a.dtype)
+        names = api.scenario_models(a.scenario, None if a.models is None else a.models)
+        api.check_dtype(a.dtype)
         if a.protocol not in scn.protocols:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only; {a.scenario} cases "
                              "end as JRC-FSM ends them")
-        sw.check_protocol(a.protocol, a.scenario)
+        api.check_protocol(a.protocol, a.scenario)
         cases = scn.validate(_read_cases(a.cases)) if a.cases else None
         params = _model_params(a, names)
         out = io.check_out_dir(a.out)
@@ -171,7 +170,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
             else "+".join(ranges) if len(scn.grids) > 1 else "the reference grid")
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
-    results = sw.sweep(
+    results = api.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
         dtype=a.dtype, progress=_err, protocol=a.protocol, params=params,
     )
@@ -183,7 +182,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         if a.protocol != "jrc":
             out = out / a.protocol
         n = io.write_jrc_layout(results, out, a.scenario)
-        io.write_summary(sw.summary(results), out, a.scenario)
+        io.write_summary(api.summary(results), out, a.scenario)
         io.write_csv_atomic(results, out / f"{a.scenario}_results.csv")
         _err(f"wrote {n} JRC-layout files, summary.csv and {a.scenario}_results.csv under {out}")
         if a.plot:
@@ -272,15 +271,15 @@ def _flag_message(msg: str, scn) -> str:
 
 def cmd_one_case(a: argparse.Namespace) -> int:
     try:
-        scn = sw.check_scenario(a.scenario)
+        scn = api.check_scenario(a.scenario)
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
-        sw.scenario_models(a.scenario, [a.model])
-        sw.check_dtype(a.dtype)
+        api.scenario_models(a.scenario, [a.model])
+        api.check_dtype(a.dtype)
         if a.protocol not in scn.protocols:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only, not {a.scenario}")
-        sw.check_protocol(a.protocol, a.scenario)
+        api.check_protocol(a.protocol, a.scenario)
         values = _one_case_values(a, scn)
         scn.validate(pd.DataFrame({k: [v] for k, v in values.items()}))
         out = io.check_out_file(a.out) if a.out else None
@@ -292,7 +291,7 @@ def cmd_one_case(a: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
 
     model = model_registry.get(a.model)
-    df, outcomes = sw.traces(a.model, pd.DataFrame({k: [v] for k, v in values.items()}),
+    df, outcomes = api.traces(a.model, pd.DataFrame({k: [v] for k, v in values.items()}),
                              params=params, dtype=a.dtype, protocol=a.protocol,
                              scenario=a.scenario)
     df, outcome = df.drop(columns="case"), outcomes.iloc[0].to_dict()

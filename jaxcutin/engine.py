@@ -36,7 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .models.base import Obs, SafetyModel, overlap, py_max, py_min
+from . import ops
+from .models.base import Obs, SafetyModel, overlap
 
 UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
 
@@ -72,6 +73,7 @@ class Carry(NamedTuple):
     first_unsafe_s: jax.Array
     steps: jax.Array
     world: Any  # the scenario's own state (other vehicles, plan sums, its outputs)
+    decel_sq: jax.Array | None  # smooth operations only: sum of decel^2 dt (m^2/s^3)
 
 
 def compute_once(tree, one):
@@ -103,18 +105,20 @@ def control(model: SafetyModel, check, params, o: Obs, model_state, was_unsafe, 
     safe after an earlier unsafe step: hold the speed; unsafe: the model reacts
     (only then does its reaction state advance).
     """
+    op = ops.current()
     chk, state_checked = compute_once(check(params, model_state, o), one)
     v_react, state_reacted = model.react(params, state_checked, o, chk)
     v = o.ego_v_mps
     step_a = follow_accel / o.freq_hz
-    v_follow = py_max(py_min(v_plan_next, v + step_a), v - step_a)
-    v_next = jnp.where(chk.safe, jnp.where(was_unsafe, v, v_follow), v_react)
-    state = jax.tree.map(lambda a, b: jnp.where(chk.safe, a, b), state_checked, state_reacted)
+    v_follow = op.py_max(op.py_min(v_plan_next, v + step_a), v - step_a)
+    v_next = op.where(chk.safe, op.where(was_unsafe, v, v_follow), v_react)
+    state = _select(chk.safe, state_checked, state_reacted)
     return chk, v_next, state
 
 
 def _select(mask, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
+    op = ops.current()
+    return jax.tree.map(lambda a, b: op.where(mask, a, b), new, old)
 
 
 def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
@@ -122,6 +126,7 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
 
     ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None.
     """
+    op = ops.current()
     scene = scn.observe(c, carry, k, lead)
     o, active, ctl = scene.obs, scene.active, scene.controlled
     min_ttc = carry.min_ttc_s
@@ -135,10 +140,11 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
     )
     state_next = _select(ctl, state_next, carry.model_state)
     v_next, state_next = compute_once((v_next, state_next), c.one)
-    hit = ctl & overlap(o)
-    unsafe_now = ctl & ~chk.safe
-    stop_now = ctl & chk.stop & c.stop_ok if model.stops_early else jnp.zeros_like(active)
-    keep = ctl & ~stop_now  # the reference breaks before taking the step's maxima
+    hit = op.and_(ctl, overlap(o))
+    unsafe_now = op.and_(ctl, op.not_(chk.safe))
+    stop_now = (op.and_(op.and_(ctl, chk.stop), c.stop_ok) if model.stops_early
+                else jnp.zeros_like(active))
+    keep = op.and_(ctl, op.not_(stop_now))  # the reference breaks before taking the maxima
     if model.writes_fuzzy:
         cfs, pfs = scn.fold_surrogates(carry, scene, chk, keep)
     else:
@@ -148,34 +154,37 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
     ego_x_next = carry.ego_x_m + v_next / c.freq_hz
     ego_v_next = v_next
     if plan is not None:  # where the model does not drive, the ego follows its plan
-        ego_x_next = jnp.where(ctl, ego_x_next, plan[0])
-        ego_v_next = jnp.where(ctl, v_next, plan[1])
+        ego_x_next = op.where(ctl, ego_x_next, plan[0])
+        ego_v_next = op.where(ctl, v_next, plan[1])
     decel = (v - v_next) * c.freq_hz
     jerk = jnp.abs(decel - carry.decel_prev_mps2) * c.freq_hz
     t_s = k.astype(v.dtype) / c.freq_hz
-    done = carry.done | stop_now if model.stops_early else carry.done
+    done = op.or_(carry.done, stop_now) if model.stops_early else carry.done
     if scene.ends is not None:
-        done = done | (active & scene.ends)
+        done = op.or_(done, op.and_(active, scene.ends))
 
     new = Carry(
         ego_x_m=ego_x_next,
         ego_v_mps=ego_v_next,
         ego_v_prev_mps=v if model.reads_prev_speed else carry.ego_v_prev_mps,
         model_state=state_next,
-        was_unsafe=carry.was_unsafe | unsafe_now,
+        was_unsafe=op.or_(carry.was_unsafe, unsafe_now),
         done=done,
-        crash=carry.crash | hit,
+        crash=op.or_(carry.crash, hit),
         cfs=cfs,
         pfs=pfs,
         min_ttc_s=min_ttc,
-        decel_prev_mps2=jnp.where(active, decel, carry.decel_prev_mps2),
-        peak_decel_mps2=jnp.where(active, jnp.maximum(carry.peak_decel_mps2, decel),
-                                  carry.peak_decel_mps2),
-        peak_jerk_mps3=jnp.where(active, jnp.maximum(carry.peak_jerk_mps3, jerk),
-                                 carry.peak_jerk_mps3),
-        first_unsafe_s=jnp.where(unsafe_now & ~carry.was_unsafe, t_s, carry.first_unsafe_s),
+        decel_prev_mps2=op.where(active, decel, carry.decel_prev_mps2),
+        peak_decel_mps2=op.where(active, jnp.maximum(carry.peak_decel_mps2, decel),
+                                 carry.peak_decel_mps2),
+        peak_jerk_mps3=op.where(active, jnp.maximum(carry.peak_jerk_mps3, jerk),
+                                carry.peak_jerk_mps3),
+        first_unsafe_s=op.where(op.and_(unsafe_now, op.not_(carry.was_unsafe)), t_s,
+                                carry.first_unsafe_s),
         steps=carry.steps + active.astype(carry.steps.dtype),
         world=world,
+        decel_sq=None if carry.decel_sq is None else
+        carry.decel_sq + op.where(active, decel * decel / c.freq_hz, 0.0),
     )
     explained = dict(model.explain(state_next)) if model.explain else {}
     base = {
@@ -183,7 +192,7 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
         "ego_v_next_mps": new.ego_v_mps, "decel_mps2": decel,
         "model_decel_mps2": explained.pop(
             "model_decel_mps2", getattr(state_next, "decel_mps2", jnp.zeros_like(v))),
-        "safe": chk.safe, "safe_after": ~new.was_unsafe, "crash_after": new.crash,
+        "safe": chk.safe, "safe_after": op.not_(new.was_unsafe), "crash_after": new.crash,
         "cfs": chk.cfs, "pfs": chk.pfs,
     }
     return new, {**scn.row(c, carry, new, scene, chk, base), **explained}
@@ -191,16 +200,18 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
 
 def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
     """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows."""
+    op = ops.current()
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
     ego_x0, world, n_lead, lead_xs = scn.start(c, static)
+    false = op.false(dtype)
     init = Carry(
         ego_x_m=ego_x0, ego_v_mps=c.ego_v_mps, ego_v_prev_mps=c.ego_v_mps,
-        model_state=model.init(params), was_unsafe=jnp.array(False), done=jnp.array(False),
-        crash=jnp.array(False), cfs=zero, pfs=zero,
-        min_ttc_s=jnp.array(jnp.nan, dtype) if scn.measures_ttc else None,
+        model_state=model.init(params), was_unsafe=false, done=false, crash=false,
+        cfs=zero, pfs=zero, min_ttc_s=jnp.array(jnp.nan, dtype) if scn.measures_ttc else None,
         decel_prev_mps2=zero, peak_decel_mps2=zero, peak_jerk_mps3=zero,
         first_unsafe_s=jnp.array(jnp.nan, dtype), steps=jnp.array(0, jnp.int32), world=world,
+        decel_sq=zero if op.smooth else None,
     )
 
     def lead_body(carry, xs):
@@ -224,6 +235,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
         "peak_decel_mps2": final.peak_decel_mps2, "peak_jerk_mps3": final.peak_jerk_mps3,
         "first_unsafe_s": final.first_unsafe_s, "steps": final.steps,
         **({"min_ttc_s": final.min_ttc_s} if scn.measures_ttc else {}),
+        **({"decel_sq": final.decel_sq} if final.decel_sq is not None else {}),
         **scn.outcome(final.world),
     }
     if not trace:
@@ -232,14 +244,18 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
     return out, rows
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _run(scn, model: SafetyModel, static, trace: bool, params, cases):
-    one = partial(simulate_case, scn, model, static, trace)
+def batched(one, model: SafetyModel, params, cases):
+    """``one(params, case)`` over every case: vmapped, in chunks of ``model.batch_chunk``
+    cases that stay in cache for models with a large state (the DBN)."""
     n = jax.tree.leaves(cases)[0].shape[0]
     if model.batch_chunk and n > model.batch_chunk:
-        # cases in chunks that stay in cache (models with a large state, the DBN)
         return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=model.batch_chunk)
     return jax.vmap(one)(params, cases)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _run(scn, model: SafetyModel, static, trace: bool, params, cases):
+    return batched(partial(simulate_case, scn, model, static, trace), model, params, cases)
 
 
 def broadcast_params(params, n: int, dtype=np.float64):

@@ -126,10 +126,10 @@ def dbn_vs_cc_data(results: pd.DataFrame, ego: float, cut: float) -> pd.DataFram
     """Per case: ``long_dist, lat_vel, category`` (index into :data:`CATEGORIES`)."""
     keys = ["long_dist", "lat_vel"]
     cc = pair(results, ego, cut, "CC_human_driver").set_index(keys)
-    ours = pair(results, ego, cut, "DBN").set_index(keys)["crash"]
-    cc = cc["crash"].reindex(ours.index)
-    cat = np.select([cc & ours, cc & ~ours, ~cc & ours], [1, 2, 3], 0)
-    return pd.DataFrame({"category": cat}, index=ours.index).reset_index()
+    dbn_crash = pair(results, ego, cut, "DBN").set_index(keys)["crash"]
+    cc = cc["crash"].reindex(dbn_crash.index)
+    cat = np.select([cc & dbn_crash, cc & ~dbn_crash, ~cc & dbn_crash], [1, 2, 3], 0)
+    return pd.DataFrame({"category": cat}, index=dbn_crash.index).reset_index()
 
 
 def dbn_vs_cc(results: dict, path: Path, ego: float, cut: float) -> tuple[Path, dict]:

@@ -1,4 +1,7 @@
-"""The paper (shared/paper/dbn-cut-in-paper.tex), once: its models, numbers and cases.
+"""The paper, once: its models, numbers and cases.
+
+K. K. Talluri, A. L. Madsen, G. Weidl, "Enhancing Safety Standards in Automated
+Systems Using Dynamic Bayesian Networks" (the DBN for cut-in scenarios).
 
 Everything jaxcutin compares with the paper comes from here: its tables (package
 data ``data/paper_tables.csv``, a copy of the shared CSV), the columns that CSV does

@@ -66,11 +66,11 @@ def pick_speed_case(results: pd.DataFrame) -> dict:
     braked), the one with the lateral speed nearest 1 m/s and the smallest gap."""
     ego, cut = paper.DBN_VS_CC_PAIR
     cc = pair(results, ego, cut, "CC_human_driver").set_index(["long_dist", "lat_vel"])
-    ours = pair(results, ego, cut, "DBN").set_index(["long_dist", "lat_vel"])
-    avoided = cc["crash"] & ~ours["crash"]
+    dbn_rows = pair(results, ego, cut, "DBN").set_index(["long_dist", "lat_vel"])
+    avoided = cc["crash"] & ~dbn_rows["crash"]
     if not avoided.any():
         raise RuntimeError("no 70/10 case where CC_human_driver crashes and the DBN does not")
-    d = pd.DataFrame({"lead": (cc["first_unsafe_s"] - ours["first_unsafe_s"])[avoided]})
+    d = pd.DataFrame({"lead": (cc["first_unsafe_s"] - dbn_rows["first_unsafe_s"])[avoided]})
     d = d.reset_index().assign(off=lambda x: (x["lat_vel"] - 1.0).abs())
     if d["lead"].notna().any():
         best = d.dropna().sort_values(["lead", "long_dist", "lat_vel"],
@@ -86,9 +86,9 @@ def avoided_without_braking(results: pd.DataFrame, ego=None, cut=None) -> tuple[
     if ego is not None:
         results = pair(results, ego, cut)
     cc = results[results["model"] == "CC_human_driver"].reset_index(drop=True)
-    ours = results[results["model"] == "DBN"].reset_index(drop=True)
-    avoided = cc["crash"] & ~ours["crash"]
-    return int(avoided.sum()), int((avoided & ours["first_unsafe_s"].isna()).sum())
+    dbn_rows = results[results["model"] == "DBN"].reset_index(drop=True)
+    avoided = cc["crash"] & ~dbn_rows["crash"]
+    return int(avoided.sum()), int((avoided & dbn_rows["first_unsafe_s"].isna()).sum())
 
 
 # ---- tables ------------------------------------------------------------------------------
@@ -107,12 +107,12 @@ def crash_percentage(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
         table = api.crash_table(res)
         for model in _models(results):
             for rng in ("low", "high"):
-                ours = float(table.loc[model, rng])
+                pct = float(table.loc[model, rng])
                 theirs = (float(ref.loc[(model, rng), "crash_pct"]) if (model, rng) in ref.index
                           else np.nan)
                 rows.append({"protocol": protocol, "model": model, "speed_range": rng,
-                             "crash_pct": _r(ours), "paper_crash_pct": theirs,
-                             "difference": _r(ours - theirs)})
+                             "crash_pct": _r(pct), "paper_crash_pct": theirs,
+                             "difference": _r(pct - theirs)})
     return pd.DataFrame(rows)
 
 

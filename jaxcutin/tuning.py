@@ -78,11 +78,8 @@ def crash_loss_fn(base: dbn.DBNParams, cases: pd.DataFrame | None = None, tau: f
     """``loss(x)`` of the crash objective, ``x = (log s_v, m_v, log s_o, m_o, logit thr)``."""
     from . import relaxed
 
-    track = relaxed.track(training_grid() if cases is None else cases)
-    # The track is closed over, so jit folds it into the program as constants: measured
-    # on the training grid, compile 10.2 s and 1.37 s a step, against 1.8 s and 2.13 s a
-    # step with the track as an argument; a fit runs many steps, so constants win.
-    return lambda x: relaxed.objective(track, _from_x(x, base), tau, comfort)
+    c = relaxed.cases(training_grid() if cases is None else cases, protocol="full")
+    return lambda x: relaxed.objective(c, _from_x(x, base), tau, comfort)
 
 
 def _floats(p: dbn.DBNParams) -> dbn.DBNParams:

@@ -2,9 +2,9 @@
 
     python sweeps/bench_tune.py [--runs 5] [--tau 0.1]
 
-Builds the training grid's track (the cut-in trajectories and the DBN filter's
-posteriors, once), compiles value-and-gradient of the relaxed objective, and times
-it: median of --runs, compile apart. A benchmark, not a test.
+Compiles value-and-gradient of the relaxed objective (the engine and the DBN's own
+code under smooth operations, jaxcutin.relaxed) over the training grid and times it:
+median of --runs, compile apart. A benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import time
 import jax
 import numpy as np
 
-import jaxcutin  # noqa: F401  (float64)
+import jaxcutin
 from jaxcutin import relaxed
 from jaxcutin import tuning as tune
 from jaxcutin.models import dbn
@@ -27,13 +27,11 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=tune.TAU)
     a = ap.parse_args()
     cases = tune.training_grid()
-    t = time.perf_counter()
-    track = relaxed.track(cases)
-    track_s = time.perf_counter() - t
+    c = relaxed.cases(cases)
     base = dbn.DBNParams()
     x = tune._to_x(base, threshold=True)
     step = jax.jit(jax.value_and_grad(
-        lambda x: relaxed.objective(track, tune._from_x(x, base), a.tau)))
+        lambda x: relaxed.objective(c, tune._from_x(x, base), a.tau)))
     t = time.perf_counter()
     compiled = step.lower(x).compile()
     compile_s = time.perf_counter() - t
@@ -43,8 +41,9 @@ def main() -> None:
         t = time.perf_counter()
         jax.block_until_ready(compiled(x))
         times.append(time.perf_counter() - t)
-    print(f"training grid {len(cases):,} cases x {track.cut_x.shape[1]} steps: track "
-          f"{track_s:.1f} s (once), compile {compile_s:.1f} s, one value-and-gradient step "
+    steps = jaxcutin.scenarios.get("cut_in").n_steps(jaxcutin.scenarios.get("cut_in").static(c))
+    print(f"training grid {len(cases):,} cases x {steps} steps: "
+          f"compile {compile_s:.1f} s, one value-and-gradient step "
           f"{np.median(times):.2f} s median of {a.runs} (min {min(times):.2f} s)")
 
 

@@ -24,22 +24,17 @@ def cases() -> pd.DataFrame:
                          "lat_vel": rng.uniform(0.1, 1.7, n).round(2)})
 
 
-@pytest.fixture(scope="module")
-def track(cases):
-    return relaxed.track(cases)
-
-
 @pytest.mark.parametrize("protocol", ["full", "jrc"])
-def test_zero_temperature_is_the_hard_simulator(cases, track, protocol):
+def test_zero_temperature_is_the_hard_simulator(cases, protocol):
     hard = jaxcutin.sweep(models=["DBN"], cases=cases, protocol=protocol)
-    out = relaxed.run(track, dbn.DBNParams(), 0.0, protocol)
+    out = relaxed.run(relaxed.cases(cases, protocol), dbn.DBNParams(), 0.0)
     np.testing.assert_array_equal(np.asarray(out.crash) > 0.5, hard["crash"].to_numpy())
     np.testing.assert_allclose(np.asarray(out.peak_decel), hard["peak_decel_mps2"], atol=1e-9)
 
 
-def test_relaxed_outcomes_converge_as_temperature_falls(cases, track):
+def test_relaxed_outcomes_converge_as_temperature_falls(cases):
     hard = jaxcutin.sweep(models=["DBN"], cases=cases, protocol="full")["crash"].to_numpy()
-    table = relaxed.agreement(track, hard, dbn.DBNParams(), [0.1, 0.03, 0.01])
+    table = relaxed.agreement(relaxed.cases(cases), hard, dbn.DBNParams(), [0.1, 0.03, 0.01])
     assert (np.diff(table["mean_abs_diff"]) < 0).all()
     assert table["agreement"].iloc[-1] >= 0.999 and table["agreement"].min() >= 0.98
 
@@ -55,3 +50,23 @@ def test_crash_objective_gradient_equals_finite_differences(cases):
         e = np.eye(5)[i] * h
         fd = (float(loss(x0 + e)) - float(loss(x0 - e))) / (2 * h)
         assert g[i] == pytest.approx(fd, rel=1e-4), i
+
+
+def test_the_relaxation_is_the_models_own_code(cases):
+    """CC_human_driver relaxes through the same engine and code as the DBN: exact at
+    tau 0, and its critical TTC gets a gradient at tau > 0."""
+    from jaxcutin.models import cc_human_driver
+
+    c = relaxed.cases(cases, "full")
+    hard = jaxcutin.sweep(models=["CC_human_driver"], cases=cases, protocol="full")
+    out = relaxed.run(c, cc_human_driver.CCParams(), 0.0, model="CC_human_driver")
+    np.testing.assert_array_equal(np.asarray(out.crash) > 0.5, hard["crash"].to_numpy())
+    np.testing.assert_allclose(np.asarray(out.peak_decel), hard["peak_decel_mps2"], atol=1e-9)
+
+    def loss(ttc):
+        p = cc_human_driver.CCParams(critical_ttc_s=ttc)
+        return relaxed.objective(c, p, 0.1, model="CC_human_driver")
+
+    g = float(jax.grad(loss)(2.0))
+    fd = (float(loss(2.0 + 1e-5)) - float(loss(2.0 - 1e-5))) / 2e-5
+    assert g < 0 and g == pytest.approx(fd, rel=1e-4)  # a longer critical TTC: fewer crashes

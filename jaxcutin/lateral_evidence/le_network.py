@@ -260,20 +260,15 @@ def _window_likelihood(s: Support, c: LECpts, d_at, v_at, e_dy0, e_v):
     return ld[:, None] * lv[None, :]
 
 
-def window_step(s: Support, c: LECpts, w: WindowBelief | None, e_dy0, e_v, factors=None):
-    """One slice on the window: ``(new window belief, P(LE | evidence up to t))``.
-
-    ``w`` None starts from the uniform prior (the first slice). With ``factors``
-    (:func:`sigmoid_factors`, traced or not) LE's CPD comes from them instead of
-    ``c.le``: the DBN's sigmoid constants stay differentiable per case.
-    """
-    return window_update(s, c, w, w is not None, e_dy0, e_v, factors)
-
-
 def window_update(s: Support, c: LECpts, w: WindowBelief | None, started, e_dy0, e_v,
                   factors=None):
-    """:func:`window_step` from ``w`` where ``started`` (may be traced), else from the
-    uniform prior."""
+    """One slice on the window: ``(new window belief, P(LE | evidence up to t))``.
+
+    From ``w`` where ``started`` (may be traced), else (or with ``w`` None: the first
+    slice) from the uniform prior. With ``factors`` (:func:`sigmoid_factors`, traced or
+    not) LE's CPD comes from them instead of ``c.le``: the DBN's sigmoid constants stay
+    differentiable per case.
+    """
     d_at, v_at = _window_at(s, c, e_dy0, e_v)
     lik = _window_likelihood(s, c, d_at, v_at, e_dy0, e_v)
     if w is None:
@@ -284,8 +279,8 @@ def window_update(s: Support, c: LECpts, w: WindowBelief | None, started, e_dy0,
         walk = jax.lax.dynamic_slice(c.v_walk, (w.v_at, v_at), (s.v_size, s.v_size))
         prior = jnp.einsum("jik,ij->kj", move, w.belief) @ walk
         prior = jnp.where(started, prior, 1.0)
-    return WindowBelief(_posterior(prior, lik), d_at, v_at), window_le(
-        s, c, d_at, v_at, _posterior(prior, lik), factors)
+    post = _posterior(prior, lik)
+    return WindowBelief(post, d_at, v_at), window_le(s, c, d_at, v_at, post, factors)
 
 
 def window_le(s: Support, c: LECpts, d_at, v_at, post, factors=None):

@@ -28,6 +28,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import ops
+
+G_MPS2 = 9.81  # JRC-FSM's g (decelerations given in g)
+
 
 class Obs(NamedTuple):
     """The state a model reads at loop index ``i`` (scalars of one case).
@@ -111,7 +115,8 @@ class SafetyModel:
 
 def overlap(o: Obs):
     """The crash test: the boxes overlap laterally and longitudinally."""
-    return (lat_gap_m(o) < 0) & (lon_gap_m(o) < 0)
+    op = ops.current()
+    return op.and_(lat_gap_m(o) < 0, op.lt(lon_gap_m(o), 0))
 
 
 def py_min(a, b):
@@ -125,17 +130,19 @@ def py_max(a, b):
 
 
 def lat_gap_m(o: Obs):
-    """``abs(y_ego - y_cut) - w_ego/2 - w_cut/2``: lateral clearance between the boxes."""
+    """``abs(y_ego - y_cut) - w_ego/2 - w_cut/2``: lateral clearance between the boxes.
+
+    Exact under smooth operations too: no model moves either car sideways."""
     return jnp.abs(o.ego_y_m - o.cut_y_m) - o.width_m / 2 - o.cut_width_m / 2
 
 
 def lon_gap_m(o: Obs):
     """``abs(x_ego - x_cut) - l_ego/2 - l_cut/2``: longitudinal clearance between the boxes."""
-    return jnp.abs(o.ego_x_m - o.cut_x_m) - o.length_m / 2 - o.cut_length_m / 2
+    return ops.current().abs(o.ego_x_m - o.cut_x_m) - o.length_m / 2 - o.cut_length_m / 2
 
 
 def ego_ahead(o: Obs):
-    return o.ego_x_m > o.cut_x_m
+    return ops.current().gt(o.ego_x_m, o.cut_x_m)
 
 
 def brake_init(rt_s) -> BrakeState:
@@ -144,12 +151,14 @@ def brake_init(rt_s) -> BrakeState:
 
 def count_down(state: BrakeState, o: Obs) -> tuple[Any, BrakeState]:
     """Whether the reaction time is still running, and the counter after this step."""
-    running = state.rt_left_s > 0
-    left = jnp.where(running, state.rt_left_s - 1 / o.freq_hz, state.rt_left_s)
+    op = ops.current()
+    running = op.gt(state.rt_left_s, 0, scale=0.1)  # smooth: margins in tenths of a second
+    left = op.where(running, state.rt_left_s - 1 / o.freq_hz, state.rt_left_s)
     return running, state._replace(rt_left_s=left)
 
 
 def jerk_limited_brake(state: BrakeState, o: Obs, jerk_mps3, max_decel_mps2):
     """Deceleration ramps by ``jerk / freq`` up to ``max_decel``; speed never below 0."""
-    decel = py_min(state.decel_mps2 + jerk_mps3 / o.freq_hz, max_decel_mps2)
-    return decel, py_max(o.ego_v_mps - decel / o.freq_hz, 0.0)
+    op = ops.current()
+    decel = op.py_min(state.decel_mps2 + jerk_mps3 / o.freq_hz, max_decel_mps2)
+    return decel, op.py_max(o.ego_v_mps - decel / o.freq_hz, 0.0)

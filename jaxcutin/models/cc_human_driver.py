@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import ops
 from .base import (
     BrakeState,
     Check,
@@ -59,25 +60,33 @@ def init(p: CCParams) -> BrakeState:
     return brake_init(p.reaction_time_s)
 
 
+def large_ttc(p: CCParams, o: Obs):
+    """``|gap_long / (v_ego - v_cut)| > critical_ttc`` (the reference's ``large_TTC``)."""
+    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
+    return ops.current().ratio_gt(gap, o.ego_v_mps - o.cut_vx_mps, p.critical_ttc_s)
+
+
 def check(p: CCParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    op = ops.current()
     ahead = ego_ahead(o)
     lat_clear = lat_gap_m(o) > 0
-    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
-    large_ttc = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.critical_ttc_s
-    stop = ~ahead & ~lat_clear & large_ttc
+    large = large_ttc(p, o)
+    stop = op.and_(op.and_(op.not_(ahead), op.not_(lat_clear)), large)
     zero = jnp.zeros_like(o.ego_v_mps)
-    return Check(safe=ahead | lat_clear | large_ttc, stop=stop, cfs=zero, pfs=zero), state
+    safe = op.or_(op.or_(ahead, lat_clear), large)
+    return Check(safe=safe, stop=stop, cfs=zero, pfs=zero), state
 
 
 def react(p: CCParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    op = ops.current()
     running, counted = count_down(state, o)
     decel, v_brake = jerk_limited_brake(state, o, p.jerk_mps3, p.max_decel_mps2)
     v_release = o.ego_v_mps - p.release_decel_mps2 / o.freq_hz
     new = BrakeState(
-        decel_mps2=jnp.where(running, p.release_decel_mps2, decel),
+        decel_mps2=op.where(running, p.release_decel_mps2, decel),
         rt_left_s=counted.rt_left_s,
     )
-    return jnp.where(running, v_release, v_brake), new
+    return op.where(running, v_release, v_brake), new
 
 
 def lane_check(p: CCParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:

@@ -1,6 +1,6 @@
 """DBN: CC_human_driver's check enhanced by lateral evidence of a lane change.
 
-After the paper (shared/paper/dbn-cut-in-paper.tex), which built the network in
+After Talluri, Madsen and Weidl's paper (:mod:`jaxcutin.paper`), which built the network in
 HUGIN and published no network file; every choice it left open is stated here
 and in the README. Per step (10 Hz):
 
@@ -36,12 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import ops
 from ..lateral_evidence import le_network as le
 from . import cc_human_driver as cc
 from .base import Check, Obs, SafetyModel, ego_ahead, lat_gap_m
@@ -105,20 +106,21 @@ def network(p: DBNParams):
 
 
 class DBNState(NamedTuple):
-    brake: Any  # CC_human_driver's reaction state
-    le_factors: Any  # (P2 over dy0 bins, P1 over V bins): LE's CPD for this case
-    belief: Any  # the filter's window over (dy0, V) (slices = 0)
-    dy0_at: Any
-    v_at: Any
-    seen: Any  # slices filtered so far
-    last_dy0: Any  # slices = K: the last K evidence indices, oldest first
-    last_v: Any
+    brake: cc.BrakeState  # CC_human_driver's reaction state
+    # (P2 over the dy0 bins, P1 over the V bins): LE's CPD for this case
+    le_factors: tuple[jax.Array, jax.Array]
+    belief: jax.Array  # the filter's window over (dy0, V) (slices = 0)
+    dy0_at: jax.Array
+    v_at: jax.Array
+    seen: jax.Array  # slices filtered so far
+    last_dy0: jax.Array  # slices = K: the last K evidence indices, oldest first
+    last_v: jax.Array
     # what this step decided, for one-case explanations
-    p_le: Any
-    safe_lat: Any
-    safe_long: Any
-    predicted_ahead: Any
-    lateral_danger: Any
+    p_le: jax.Array
+    safe_lat: jax.Array
+    safe_long: jax.Array
+    predicted_ahead: jax.Array
+    lateral_danger: jax.Array
 
 
 def init(p: DBNParams) -> DBNState:
@@ -126,14 +128,14 @@ def init(p: DBNParams) -> DBNState:
     like = jnp.asarray(p.threshold)
     w = le.window_start(sup, like.dtype)
     k = max(int(p.slices), 1)
-    false = jnp.array(False)
+    false = ops.current().false(like.dtype)
     return DBNState(
         brake=cc.init(p.cc),
         le_factors=tuple(f.astype(like.dtype) for f in le.sigmoid_factors(p, GRID)),
         belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=jnp.int32(0),
         last_dy0=jnp.zeros((k,), jnp.int32), last_v=jnp.zeros((k,), jnp.int32),
-        p_le=jnp.zeros_like(like), safe_lat=false, safe_long=false, predicted_ahead=false,
-        lateral_danger=false,
+        p_le=jnp.zeros_like(like), safe_lat=jnp.array(False), safe_long=false,
+        predicted_ahead=false, lateral_danger=false,
     )
 
 
@@ -171,22 +173,26 @@ def predicted_ahead(p: DBNParams, o: Obs):
     gap = lat_gap_m(o)
     closing = (o.cut_vy_mps < 0) & (gap > 0)
     ttb = jnp.where(closing, gap / jnp.where(closing, -o.cut_vy_mps, o.freq_hz), 0.0)
-    return closing & (o.ego_x_m + o.ego_v_mps * ttb > o.cut_x_m + o.cut_vx_mps * ttb)
+    op = ops.current()
+    return op.and_(closing, op.gt(o.ego_x_m + o.ego_v_mps * ttb, o.cut_x_m + o.cut_vx_mps * ttb))
 
 
 def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
+    op = ops.current()
     s = _filter(p, s, o)
-    gap = o.cut_x_m - o.ego_x_m - o.length_m / 2 - o.cut_length_m / 2
-    safe_long = jnp.abs(jnp.abs(gap) / (o.ego_v_mps - o.cut_vx_mps)) > p.cc.critical_ttc_s
+    safe_long = cc.large_ttc(p.cc, o)  # CC_human_driver's Safe: TTC above the critical
     safe_lat = lat_gap_m(o) > 0
     ahead_then = predicted_ahead(p, o)
-    lateral_danger = ~safe_lat | ((s.p_le >= p.threshold) & ~ahead_then)
-    behind = ~ego_ahead(o)
+    lateral_danger = op.or_(op.not_(safe_lat),
+                            op.and_(op.ge_odds(s.p_le, p.threshold), op.not_(ahead_then)))
+    behind_danger = op.and_(op.not_(ego_ahead(o)), lateral_danger)
     zero = jnp.zeros_like(o.ego_v_mps)
-    chk = Check(safe=~(behind & lateral_danger & ~safe_long),
-                stop=behind & lateral_danger & safe_long, cfs=zero, pfs=zero)
-    return chk, s._replace(safe_lat=safe_lat, safe_long=safe_long, predicted_ahead=ahead_then,
-                           lateral_danger=lateral_danger)
+    chk = Check(safe=op.not_(op.and_(behind_danger, op.not_(safe_long))),
+                stop=op.and_(behind_danger, safe_long), cfs=zero, pfs=zero)
+    dtype = s.p_le.dtype
+    return chk, s._replace(safe_lat=safe_lat, safe_long=op.flag(safe_long, dtype),
+                           predicted_ahead=op.flag(ahead_then, dtype),
+                           lateral_danger=op.flag(lateral_danger, dtype))
 
 
 def react(p: DBNParams, s: DBNState, o: Obs, c: Check) -> tuple[jax.Array, DBNState]:
@@ -224,6 +230,6 @@ def describe_trace(df, p: DBNParams) -> list[str]:
 MODEL = SafetyModel(
     "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, batch_chunk=1024,
     explain=explain, describe_trace=describe_trace, colour="black", marker="x",
-    source="the paper (shared/paper): CC_human_driver's check with a Dynamic Bayesian "
-           "Network's lateral evidence",
+    source="Talluri, Madsen, Weidl, Enhancing Safety Standards in Automated Systems Using "
+           "Dynamic Bayesian Networks (jaxcutin.paper)",
 )

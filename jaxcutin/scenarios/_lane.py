@@ -26,7 +26,6 @@ from . import cut_in
 from .base import Scenario
 
 LOOP_STEPS = cut_in.HORIZON_SAMPLES - 1  # JRC-FSM: for i in range(iterations - 1)
-G_MPS2 = 9.81
 JRC_NAMES = {"crash": "Crash", "crash_front": "Crash_front", "pfs": "PFS", "cfs": "CFS"}
 UNITS = {"velocity": "km/h", "front_distance": "m", "lateral_velocities": "m/s",
          "max_deceleration": "g"}

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ..engine import Scene
-from ..models.base import lon_gap_m, overlap, py_max
+from ..models.base import G_MPS2, lon_gap_m, overlap, py_max
 from . import _lane, cut_in
 
 
@@ -71,7 +71,7 @@ class CarFollowing(_lane.LaneScenario):
         n = len(frame)
         v = np.asarray(frame["velocity"], np.float64) / 3.6
         gap_m = _lane.initial_gaps(model, params, v)
-        decel = _lane.G_MPS2 * np.asarray(frame["max_deceleration"], np.float64)
+        decel = G_MPS2 * np.asarray(frame["max_deceleration"], np.float64)
         cases = CarFollowingCases(
             ego_v_mps=v.astype(dtype), lead_x0_m=(gap_m + cut_in.LENGTH_M).astype(dtype),
             lead_decel_mps2=decel.astype(dtype), **_lane.common_leaves(n, dtype),

@@ -48,6 +48,7 @@ import numpy as np
 import pandas as pd
 
 from .. import models as model_registry
+from .. import ops
 from ..engine import Scene, compute_once
 from ..models.base import Obs, lat_gap_m, py_max
 from .base import Scenario, check_columns
@@ -376,7 +377,8 @@ class CutIn(Scenario):
     def observe(self, c: CutInCases, carry, k, lead):
         n_samples = HORIZON_SAMPLES + c.lead_len + 1
         valid = k < n_samples
-        active = (k < n_samples - 1) & ~carry.done
+        op = ops.current()
+        active = op.and_(k < n_samples - 1, op.not_(carry.done))
         cut_x, cut_y, cut_vy = compute_once(cut_in_state(c, lead, carry.world, k), c.one)
         ego_y = jnp.zeros_like(carry.ego_x_m)  # the ego keeps to y = 0
         ttc = ttc_2d(c, carry.ego_x_m, carry.ego_v_mps, ego_y, cut_x, cut_y, cut_vy)
@@ -391,9 +393,10 @@ class CutIn(Scenario):
 
     def advance(self, c: CutInCases, carry, scene, hit, k, lead, model):
         w = carry.world
-        crash_type = jnp.where(
-            hit & ~carry.crash, jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2),
-            w.crash_type,
+        op = ops.current()
+        crash_type = op.where(
+            op.and_(hit, op.not_(carry.crash)),
+            jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2), w.crash_type,
         )
         # The next index: the simulated sample, or the ego's plan once the loop has
         # ended (only a model that stops early ever reads the plan).
