@@ -15,14 +15,23 @@ The flag must be in ``XLA_FLAGS`` before JAX creates its CPU backend, so this
 module runs when :mod:`jaxcutin` is imported. Set ``JAXCUTIN_KEEP_XLA_FLAGS=1``
 to leave ``XLA_FLAGS`` alone (results may then differ from the reference in
 rare threshold cases).
+
+Compiled programs are kept in JAX's persistent compilation cache, in
+``$JAXCUTIN_CACHE_DIR`` or else ``$XDG_CACHE_HOME/jaxcutin/xla`` (``~/.cache/...``),
+so a second run of any command skips compiling. JAX's cache key covers the
+program, the JAX and XLA versions and ``XLA_FLAGS``, so a cached program is the one
+a fresh compile would give. ``JAXCUTIN_NO_CACHE=1`` (or the CLI's ``--no-cache``)
+turns it off.
 """
 
 from __future__ import annotations
 
 import os
 import warnings
+from pathlib import Path
 
 ISA_FLAG = "--xla_cpu_max_isa=AVX"
+CACHE_MIN_COMPILE_S = 0.2  # programs that compile faster than this are not worth a file
 
 
 def configure_xla_flags() -> None:
@@ -35,11 +44,34 @@ def configure_xla_flags() -> None:
     os.environ["XLA_FLAGS"] = (flags + " " + ISA_FLAG).strip()
 
 
+def cache_dir() -> Path | None:
+    """The persistent compilation cache's folder, or None where it is turned off."""
+    if os.environ.get("JAXCUTIN_NO_CACHE", "") not in ("", "0"):
+        return None
+    if os.environ.get("JAXCUTIN_CACHE_DIR"):
+        return Path(os.environ["JAXCUTIN_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxcutin" / "xla"
+
+
+def configure_cache(enabled: bool = True) -> Path | None:
+    """Point JAX's persistent compilation cache at :func:`cache_dir` (or turn it off);
+    effective for every program compiled after the call. Returns the folder used."""
+    import jax
+
+    folder = cache_dir() if enabled else None
+    jax.config.update("jax_compilation_cache_dir", None if folder is None else str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return folder
+
+
 def configure_jax() -> None:
-    """Enable float64 and warn when the CPU backend already started without the flag."""
+    """Enable float64 and the compilation cache; warn when the CPU backend already started
+    without the no-FMA flag."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    configure_cache()
     try:
         from jax._src import xla_bridge
 

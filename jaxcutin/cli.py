@@ -30,9 +30,15 @@ def _parser() -> argparse.ArgumentParser:
         prog="jaxcutin",
         description="JRC-FSM cut-in scenarios and safety models as one batched JAX scan.",
     )
+    p.add_argument("--version", action="version", version=_version_text())
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--no-cache", action="store_true",
+                        help="compile afresh, without the persistent compilation cache "
+                             "(also JAXCUTIN_NO_CACHE=1; jaxcutin --version shows its folder)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("sweep", help="run the reference grids (or a file of cases) for models")
+    s = sub.add_parser("sweep", parents=[common],
+                       help="run the reference grids (or a file of cases) for models")
     s.add_argument("--scenario", default="cut_in",
                    help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
     s.add_argument("--range", dest="speed_range", default="all",
@@ -55,12 +61,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
 
-    r = sub.add_parser("reproduce", help="every table and figure of the paper, and a report")
+    r = sub.add_parser("reproduce", parents=[common],
+                       help="every table and figure of the paper, and a report")
     r.add_argument("--out", required=True, help="output folder (new or empty, or use --force)")
     r.add_argument("--force", action="store_true",
                    help="write into a non-empty --out, replacing the files reproduce writes")
 
-    t = sub.add_parser("tune", help="fit the DBN's LE sigmoid with jax.grad (optax Adam)")
+    t = sub.add_parser("tune", parents=[common],
+                       help="fit the DBN's LE sigmoid with jax.grad (optax Adam)")
     t.add_argument("--objective", default="labels",
                    help="labels (default): lane-change labels of the paper's calibration "
                         "scenario; crashes: soft crashes and braking comfort through the "
@@ -71,7 +79,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0,
                    help="0: start at the paper's constants; other: a perturbed start")
 
-    o = sub.add_parser("one-case", help="one case, with a per-step trace")
+    o = sub.add_parser("one-case", parents=[common],
+                       help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
                    help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
     o.add_argument("--model", required=True,
@@ -312,8 +321,20 @@ def _write_trace(df: pd.DataFrame, out) -> int:
     return 0
 
 
+def _version_text() -> str:
+    from . import __version__, _config
+
+    folder = _config.cache_dir()
+    where = f"compilation cache: {folder}" if folder else "compilation cache: off"
+    return f"jaxcutin {__version__}; {where}"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.no_cache:
+        from . import _config
+
+        _config.configure_cache(enabled=False)
     try:
         if args.command == "sweep":
             return cmd_sweep(args)

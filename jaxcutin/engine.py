@@ -159,9 +159,10 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
     decel = (v - v_next) * c.freq_hz
     jerk = jnp.abs(decel - carry.decel_prev_mps2) * c.freq_hz
     t_s = k.astype(v.dtype) / c.freq_hz
-    done = op.or_(carry.done, stop_now) if model.stops_early else carry.done
+    # a case ends at most once: the step's end needs the case not ended yet (ctl, active)
+    done = op.or_disjoint(carry.done, stop_now) if model.stops_early else carry.done
     if scene.ends is not None:
-        done = op.or_(done, op.and_(active, scene.ends))
+        done = op.or_disjoint(done, op.and_(active, scene.ends))
 
     new = Carry(
         ego_x_m=ego_x_next,

@@ -59,6 +59,11 @@ class Exact:
         return a | b
 
     @staticmethod
+    def or_disjoint(a, b):
+        """``a | b`` for events that cannot both hold (a latch and its first firing)."""
+        return a | b
+
+    @staticmethod
     def not_(a):
         return ~a
 
@@ -129,9 +134,13 @@ class Smooth:
         return _p(a) * _p(b)
 
     @staticmethod
-    def or_(a, b):
+    def or_(a, b):  # independent events
         a, b = _p(a), _p(b)
         return a + b - a * b
+
+    @staticmethod
+    def or_disjoint(a, b):
+        return _p(a) + _p(b)
 
     @staticmethod
     def not_(a):

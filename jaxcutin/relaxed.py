@@ -60,8 +60,8 @@ def run(c: sc.CutInCases, p, tau: float, model: str = "DBN") -> Outcome:
     if m.stops_early and not np.any(c.stop_ok):
         # protocol full: no case may end early, which the engine then knows before it
         # traces; the model's state stays exact where no parameter changes it (the DBN's
-        # filter), so its derivatives are not carried through every step (measured:
-        # 11.0 s -> see README for a value-and-gradient step over the training grid)
+        # filter), so its derivatives are not carried through every step (measured: a
+        # value-and-gradient step over the training grid 11.0 s -> 2.2 s)
         m = _never_stops(m)
     return _run(c, p, float(tau), m, scn.static(c))
 
