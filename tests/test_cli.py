@@ -188,3 +188,28 @@ def test_params_flag_errors_name_model_and_field(tmp_path, capsys, arg, content,
     assert code == 2
     assert len(err) == 1 and message.format(p) in err[0], err
     assert not out.exists()  # refused before anything was written or compiled
+
+
+def test_compilation_cache_folder_and_switch(tmp_path, cases_file):
+    env = {**os.environ, "JAXCUTIN_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("JAXCUTIN_NO_CACHE", None)
+    r = subprocess.run([sys.executable, "-m", "jaxcutin", "--version"], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and f"compilation cache: {tmp_path / 'cache'}" in r.stdout
+
+    def sweep(out, *extra, **more_env):
+        return subprocess.run([sys.executable, "-m", "jaxcutin", "sweep", *extra, "--cases",
+                               str(cases_file), "--models", "RSS", "--out", str(tmp_path / out)],
+                              env={**env, **more_env}, capture_output=True, text=True,
+                              timeout=600)
+
+    assert sweep("off", "--no-cache").returncode == 0
+    assert not (tmp_path / "cache").exists()  # --no-cache writes nothing
+    assert sweep("off2", JAXCUTIN_NO_CACHE="1").returncode == 0
+    assert not (tmp_path / "cache").exists()
+    assert sweep("on").returncode == 0
+    assert any((tmp_path / "cache").iterdir())  # the compiled program was kept
+    warm = sweep("on2")  # the second run reads it: same outputs
+    assert warm.returncode == 0
+    a, b = (pd.read_csv(tmp_path / d / "cases_results.csv") for d in ("on", "on2"))
+    pd.testing.assert_frame_equal(a, b)
