@@ -30,7 +30,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="jaxcutin",
         description="JRC-FSM cut-in scenarios and safety models as one batched JAX scan.",
     )
-    p.add_argument("--version", action="version", version=_version_text())
+    p.add_argument("--version", action=_Version, nargs=0,
+                   help="print the version and the compilation cache's folder, and exit")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--no-cache", action="store_true",
                         help="compile afresh, without the persistent compilation cache "
@@ -319,6 +320,14 @@ def _write_trace(df: pd.DataFrame, out) -> int:
         io.write_csv_atomic(df, out)
         print(f"wrote {len(df)} steps to {out}")
     return 0
+
+
+class _Version(argparse.Action):
+    """``--version``, printed as it is (argparse's own action wraps long paths)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_version_text())
+        parser.exit()
 
 
 def _version_text() -> str:

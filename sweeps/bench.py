@@ -2,11 +2,11 @@
 
     python sweeps/bench.py                 # both grids, all five models, float64, 7 runs
     python sweeps/bench.py --dtype float32 --runs 5
-    python sweeps/bench.py --cli           # also the whole CLI command: wall time, peak memory
+    python sweeps/bench.py --cli           # also the whole CLI command, cold and warm cache
     python sweeps/bench.py --agreement     # float32 against float64, case by case
     python sweeps/bench.py --scenario cut_out       # or car_following: its grid, its models
     python sweeps/bench.py --models DBN --dbn-params p.json   # e.g. {"slices": 15, ...}
-    python sweeps/bench.py --reproduce 3   # the whole `jaxcutin reproduce` command
+    python sweeps/bench.py --reproduce 3   # the whole `jaxcutin reproduce`, cold and warm
 
 Steady state is the median of ``--runs`` executions of the compiled scan (compile
 excluded). Case-steps count the scan's steps: every case runs the batch's full
@@ -70,33 +70,34 @@ def bench_models(models, dtype: str, runs: int, speed_range: str,
     return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
 
 
-def bench_cli(models: str, repeats: int, scen: str = "cut_in") -> pd.DataFrame:
+def _timed(args: list[str], env: dict) -> float:
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "jaxcutin", *args], check=True, capture_output=True,
+                   env=env)
+    return time.perf_counter() - t
+
+
+def bench_command(args: list[str], repeats: int) -> pd.DataFrame:
+    """Wall time of a whole ``jaxcutin`` command, cold (an empty compilation cache) then
+    warm (the same command again with the cache the cold run filled), ``repeats`` times;
+    peak memory (the largest child's). ``args`` may hold ``{out}`` for a fresh folder."""
     rows = []
     for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "jaxcutin", "sweep", "--scenario", scen, "--models",
-                   models, "--out", out]
-            before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-            t = time.perf_counter()
-            subprocess.run(cmd, check=True, capture_output=True)
-            wall = time.perf_counter() - t
-            peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-            rows.append({"wall_s": wall, "peak_rss_mb": max(peak, before) / 1024})
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
+            env.pop("JAXCUTIN_NO_CACHE", None)
+            row = {}
+            for run in ("cold", "warm"):
+                row[f"{run}_s"] = _timed([a.format(out=f"{tmp}/{run}") for a in args], env)
+            row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+            rows.append(row)
     return pd.DataFrame(rows)
 
 
-def bench_reproduce(repeats: int) -> pd.DataFrame:
-    """Wall time and peak memory of the whole ``jaxcutin reproduce`` command."""
-    rows = []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "jaxcutin", "reproduce", "--out", out + "/paper"]
-            t = time.perf_counter()
-            subprocess.run(cmd, check=True, capture_output=True)
-            rows.append({"wall_s": time.perf_counter() - t,
-                         "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-                         / 1024})
-    return pd.DataFrame(rows)
+def _command_line(name: str, r: pd.DataFrame) -> str:
+    return (f"{name} x{len(r)}: cold (empty compilation cache) median {r['cold_s'].median():.1f}"
+            f" s, warm median {r['warm_s'].median():.1f} s (min {r['warm_s'].min():.1f}), "
+            f"peak RSS {r['peak_rss_mb'].max():.0f} MB")
 
 
 def agreement(models) -> pd.DataFrame:
@@ -133,10 +134,8 @@ def main() -> None:
                     help="only time `jaxcutin reproduce` end to end, N times")
     a = ap.parse_args()
     if a.reproduce:
-        r = bench_reproduce(a.reproduce)
-        print(f"`jaxcutin reproduce` x{a.reproduce}: wall median {r['wall_s'].median():.1f} s "
-              f"(min {r['wall_s'].min():.1f}, max {r['wall_s'].max():.1f}), peak RSS "
-              f"{r['peak_rss_mb'].max():.0f} MB")
+        r = bench_command(["reproduce", "--out", "{out}"], a.reproduce)
+        print(_command_line("`jaxcutin reproduce`", r))
         return
     if a.runs < 1:
         ap.error("--runs must be >= 1")
@@ -153,11 +152,10 @@ def main() -> None:
     print(f"\n{a.scenario}, per model, {what}, {a.dtype}, median of {a.runs} runs:")
     print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}" if v < 1e4 else f"{v:,.0f}"))
     if a.cli:
-        cli = bench_cli(a.models, a.cli_repeats, a.scenario)
-        print(f"\nCLI `jaxcutin sweep --scenario {a.scenario} --models {a.models}` "
-              f"x{a.cli_repeats}:")
-        print(f"wall median {cli['wall_s'].median():.2f} s (min {cli['wall_s'].min():.2f}), "
-              f"peak RSS {cli['peak_rss_mb'].max():.0f} MB")
+        r = bench_command(["sweep", "--scenario", a.scenario, "--models", a.models, "--out",
+                           "{out}"], a.cli_repeats)
+        print("\n" + _command_line(f"`jaxcutin sweep --scenario {a.scenario} --models "
+                                   f"{a.models}`", r))
     if a.agreement and a.scenario == "cut_in":
         print("\nfloat32 against float64, both grids:")
         print(agreement(models).to_string(index=False))
