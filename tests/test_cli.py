@@ -213,3 +213,19 @@ def test_compilation_cache_folder_and_switch(tmp_path, cases_file):
     assert warm.returncode == 0
     a, b = (pd.read_csv(tmp_path / d / "cases_results.csv") for d in ("on", "on2"))
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_written_files_get_the_umask_permissions(tmp_path, cases_file):
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "out"
+        assert cli.main(["sweep", "--cases", str(cases_file), "--models", "RSS",
+                         "--out", str(out)]) == 0
+        path = io.write_csv_atomic(pd.DataFrame({"a": [1]}), tmp_path / "x.csv")
+        for p in (out / "cases_results.csv", path):
+            assert (p.stat().st_mode & 0o777) == 0o644, oct(p.stat().st_mode)
+        os.umask(0o077)
+        path = io.write_csv_atomic(pd.DataFrame({"a": [1]}), tmp_path / "y.csv")
+        assert (path.stat().st_mode & 0o777) == 0o600
+    finally:
+        os.umask(old)
