@@ -110,3 +110,27 @@ def test_a_sixth_model_reaches_sweeps_and_figures(monkeypatch):
     colour, _ = figures.style("Sixth")
     assert colour in figures.SPARE_COLOURS and colour != figures.style("CC_human_driver")[0]
     assert np.isfinite(res["min_ttc"]).all()
+
+
+def test_reproduce_tables_take_a_model_the_paper_lacks(monkeypatch):
+    from jaxcutin import paper, reproduce
+
+    monkeypatch.setitem(models.REGISTRY, "Sixth", SIXTH)
+    grid = jaxcutin.api.case_frame("all")
+    pairs = [(e, c) for _, e, c in paper.CRITICAL]
+    keep = grid[[(e, c) in pairs for e, c in zip(grid["ego_kmh"], grid["cut_in_kmh"],
+                                                 strict=True)]].iloc[::7]
+    names = [*paper.MODELS, "Sixth"]
+    results = {}
+    for protocol in ("jrc", "full"):
+        res = jaxcutin.sweep(models=names, cases=keep[list(keep.columns[1:])],
+                             protocol=protocol)
+        res["speed_range"] = np.tile(keep["speed_range"].to_numpy(), len(names))
+        results[protocol] = res
+    pct = reproduce.crash_percentage(results, paper.tables())
+    six = pct[pct["model"] == "Sixth"]
+    assert len(six) == 4 and six["paper_crash_pct"].isna().all() and six["crash_pct"].notna().all()
+    crit = reproduce.critical_scenarios(results, paper.tables())
+    six = crit[crit["model"] == "Sixth"]
+    assert len(six) == 8 and six["paper_crashes"].isna().all()
+    assert crit.loc[crit["model"] == "FSM", "paper_crashes"].notna().all()
