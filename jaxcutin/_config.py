@@ -9,7 +9,7 @@ decide thresholds in JRC-FSM's models (crash / no crash, safe / unsafe):
   (AVX, 4 doubles wide) but leaves FMA out, so every product is rounded.
 * ``a / broadcast(b)`` is rewritten to ``a * (1 / b)`` by XLA's algebraic
   simplifier. That one is handled in the kernels: every divisor is a per-case
-  array (see :mod:`jaxcutin.scenario`), never a scalar constant.
+  array (see :mod:`jaxcutin.scenarios.cut_in`), never a scalar constant.
 
 The flag must be in ``XLA_FLAGS`` before JAX creates its CPU backend, so this
 module runs when :mod:`jaxcutin` is imported. Set ``JAXCUTIN_KEEP_XLA_FLAGS=1``

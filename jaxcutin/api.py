@@ -31,7 +31,7 @@ def check_scenario(scenario: str) -> scenarios.Scenario:
 
 def check_protocol(protocol: str, scenario: str = "cut_in") -> str:
     if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
+        raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}; got {protocol!r}")
     scn = scenarios.get(scenario)
     if protocol not in scn.protocols:
         raise ValueError(f"protocol {protocol!r} is not for {scenario}; {scenario} cases end "
@@ -56,7 +56,7 @@ def scenario_models(scenario: str, models) -> list[str]:
 def check_dtype(dtype) -> type:
     key = np.dtype(dtype).name if not isinstance(dtype, str) else dtype
     if key not in DTYPES:
-        raise ValueError(f"dtype must be one of {list(DTYPES)}; got {dtype!r}")
+        raise ValueError(f"dtype must be one of {', '.join(DTYPES)}; got {dtype!r}")
     return DTYPES[key]
 
 

@@ -7,6 +7,7 @@ compiled; errors print one line naming the parameter and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 
@@ -19,6 +20,26 @@ from .models import params as model_params
 
 class UsageError(ValueError):
     pass
+
+
+# what the API calls a value -> the flag a user typed for it (errors name the flag)
+FLAGS = {"scenario": "--scenario", "speed_range": "--range", "dtype": "--dtype",
+         "protocol": "--protocol", "objective": "--objective", "steps": "--steps",
+         "learning rate": "--lr"}
+
+
+def _flagged(msg: str, models_flag: str = "--models", cases: str | None = None) -> str:
+    """An API error as the user's command line says it: the flag's name, and for a
+    ``--cases`` file the line (the header is line 1) instead of the frame's row."""
+    for name, flag in FLAGS.items():
+        if msg.startswith(f"{name} must be"):
+            msg = flag + msg[len(name):]
+            break
+    if msg.startswith("unknown model"):
+        msg = f"{models_flag}: {msg}"
+    if cases is not None:
+        msg = re.sub(r"\brow (\d+)\b", lambda m: f"line {int(m.group(1)) + 2} of {cases}", msg)
+    return msg
 
 
 def _err(msg: str) -> None:
@@ -43,7 +64,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="cut_in",
                    help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
     s.add_argument("--range", dest="speed_range", default="all",
-                   help="cut_in grid: low (15,930 cases), high (14,040) or all")
+                   help="cut_in grid: low (15,930 cases), high (14,040) or all (default)")
     s.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' "
                         f"({', '.join(model_registry.names())}); default: every model the "
@@ -165,17 +186,17 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         if len(scn.grids) == 1 and a.speed_range != "all":
             raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
         ranges = scn.grid_names(a.speed_range)
-        names = api.scenario_models(a.scenario, None if a.models is None else a.models)
+        names = api.scenario_models(a.scenario, a.models)
         api.check_dtype(a.dtype)
+        api.check_protocol(a.protocol)
         if a.protocol not in scn.protocols:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only; {a.scenario} cases "
                              "end as JRC-FSM ends them")
-        api.check_protocol(a.protocol, a.scenario)
         cases = scn.validate(_read_cases(a.cases)) if a.cases else None
         params = _model_params(a, names)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(_flagged(str(e), cases=a.cases)) from None
 
     what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
             else "+".join(ranges) if len(scn.grids) > 1 else "the reference grid")
@@ -233,7 +254,7 @@ def cmd_tune(a: argparse.Namespace) -> int:
         tune.check_args(a.objective, a.steps, a.lr)
         out = io.check_out_file(a.out)
     except ValueError as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(_flagged(str(e))) from None
     every = max(1, a.steps // 20)
 
     def progress(step: int, loss: float) -> None:
@@ -283,18 +304,19 @@ def cmd_one_case(a: argparse.Namespace) -> int:
     try:
         scn = api.check_scenario(a.scenario)
     except ValueError as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(_flagged(str(e))) from None
     try:
+        model_registry.get(a.model)  # one model ('all' is for sweep)
         api.scenario_models(a.scenario, [a.model])
         api.check_dtype(a.dtype)
+        api.check_protocol(a.protocol)
         if a.protocol not in scn.protocols:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only, not {a.scenario}")
-        api.check_protocol(a.protocol, a.scenario)
         values = _one_case_values(a, scn)
         scn.validate(pd.DataFrame({k: [v] for k, v in values.items()}))
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
-        raise UsageError(_flag_message(str(e), scn)) from None
+        raise UsageError(_flagged(_flag_message(str(e), scn), "--model")) from None
     try:
         params = _model_params(a, [a.model]).get(a.model)
     except ValueError as e:
@@ -318,7 +340,7 @@ def cmd_one_case(a: argparse.Namespace) -> int:
 def _write_trace(df: pd.DataFrame, out) -> int:
     if out is not None:
         io.write_csv_atomic(df, out)
-        print(f"wrote {len(df)} steps to {out}")
+        print(f"wrote {len(df)} rows (one per sample) to {out}")
     return 0
 
 

@@ -21,7 +21,7 @@ The engine owns the rest, written once for every scenario and model:
 Every case runs the same fixed number of steps and masks freeze it after its end,
 so a batch is one ``lax.scan`` (a lead-in phase first where the scenario has one,
 then the main phase), one ``vmap`` over cases (in chunks for models with a large
-state), compiled once per shape (:func:`cached_compile`).
+state), compiled once per shape (:func:`prepare`).
 
 The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
 :class:`~jaxcutin.scenarios.base.Scenario` objects, not names.

@@ -32,11 +32,14 @@ def check_out_dir(path: str | os.PathLike) -> Path:
 
 
 def check_out_file(path: str | os.PathLike) -> Path:
-    """Check that ``path`` can be created as a file (its folder exists or can be made)."""
+    """Check that ``path`` can be created as a file in a folder that exists."""
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"--out {str(p)!r} is a folder; give a file name such as trace.csv")
-    check_out_dir(p.parent if str(p.parent) else ".")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.exists():
+        raise ValueError(f"--out {str(p)!r}: the folder {str(folder)!r} does not exist")
+    check_out_dir(folder)
     return p
 
 

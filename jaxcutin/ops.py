@@ -1,17 +1,23 @@
 """The comparisons and branches of the models' and the engine's code: exact, or smooth.
 
-The engine, the scenarios and the models write every decision that depends on a
-model's parameters (or on the ego's motion, which they change) through
-:func:`current`: ``ops.gt(a, b)``, ``ops.where(c, x, y)``, ``ops.py_min(a, b)`` and
-the like. Normally that is :data:`EXACT`, which returns exactly what ``a > b``,
-``jnp.where`` and the reference's ``min``/``max`` return, so the hard simulator is
-the reference, bit for bit. :func:`smooth` swaps in :class:`Smooth` at a
-temperature ``tau`` while a function is traced (``jaxcutin.relaxed``): every
+The engine, the cut-in scenario and the models that declare ``smooth`` (CC_human_driver
+and the DBN) write every decision that depends on a model's parameters (or on the
+ego's motion, which they change) through :func:`current`: ``ops.gt(a, b)``,
+``ops.where(c, x, y)``, ``ops.py_min(a, b)`` and the like. Normally that is
+:data:`EXACT`, which returns exactly what ``a > b``, ``jnp.where`` and the reference's
+``min``/``max`` return, so the hard simulator is the reference, bit for bit.
+:func:`smooth` swaps in :class:`Smooth` at a temperature ``tau`` while a function is
+traced (``jaxcutin.relaxed``): every
 comparison becomes a sigmoid of its margin (divided by ``tau`` times the margin's
 ``scale``), a condition a probability, a branch a mixture weighted by it, and
 ``min``, ``max`` and ``abs`` a softplus; the same code then gives outcomes that are
 smooth in the parameters. Comparisons that no parameter can change (loop indices,
 the cut-in car's lateral position) stay plain ``jnp`` code.
+
+Smooth branches are mixtures, so both sides must be finite (a NaN or inf on the side
+not taken still reaches the result): in smooth runs the engine's ``first_unsafe_s``
+(NaN until a first unsafe step) and ``steps`` (a probability cut to an integer) are
+not meaningful outputs; the relaxed objectives do not read them.
 """
 
 from __future__ import annotations
@@ -124,7 +130,7 @@ class Smooth:
     def where(c, x, y):
         if x is y:  # the same value either way (a state leaf no branch changes): keep it
             return x  # exact, so no derivative flows where none exists
-        if not jnp.issubdtype(jnp.result_type(y), jnp.floating):  # discrete values stay so
+        if not jnp.issubdtype(jnp.result_type(x, y), jnp.floating):  # discrete values stay so
             return jnp.where(_p(c) > 0.5, x, y)
         c = _p(c)
         return c * x + (1 - c) * y

@@ -12,8 +12,11 @@ for the reaction counter), every branch a mixture weighted by it, every ``min``,
 end of a case under ``jrc``) a probability. The ego's speed, the model's state and
 a soft crash (the probability of at least one overlapping step) are then smooth in
 the model's parameters. At ``tau = 0`` the same code runs with the exact operations:
-it is the hard simulator, case for case; as ``tau`` falls the relaxed outcomes
-approach it (:func:`agreement`).
+it is the hard simulator, case for case (tested for the DBN and CC_human_driver; a
+model whose code divides by a parameter may differ in the last bit, since the
+parameters are broadcast inside the compiled program here); as ``tau`` falls the
+relaxed outcomes approach it (:func:`agreement`). Models that declare
+``SafetyModel.smooth`` (written with :mod:`jaxcutin.ops`) relax; others are refused.
 
 What no parameter changes stays exact: the cut-in car's motion, the lateral tests,
 the loop's indices, and the DBN filter's posterior over the hidden lateral state
@@ -57,6 +60,10 @@ def run(c: sc.CutInCases, p, tau: float, model: str = "DBN") -> Outcome:
     vmapped over cases), differentiable in the leaves of its parameters ``p``."""
     scn = scenarios.get("cut_in")
     m = model_registry.get(model)
+    if not m.smooth:
+        smooth = ", ".join(n for n in model_registry.names() if model_registry.get(n).smooth)
+        raise ValueError(f"{model} is not written with jaxcutin.ops (SafetyModel.smooth), so "
+                         f"it has no smooth relaxation; models that have one: {smooth}")
     if m.stops_early and not np.any(c.stop_ok):
         # protocol full: no case may end early, which the engine then knows before it
         # traces; the model's state stays exact where no parameter changes it (the DBN's

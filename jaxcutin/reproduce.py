@@ -44,8 +44,12 @@ def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
         progress(f"sweep: both grids, {len(models)} models, protocol {protocol}")
         results[protocol] = api.sweep(models=models, protocol=protocol, progress=progress)
     case = pick_speed_case(results["jrc"])
-    progress(f"traces: {paper.PROFILE_CASE} for every model; {case} for CC_human_driver "
-             "and DBN")
+    def text(c: dict) -> str:
+        return (f"{c['ego_kmh']:g}/{c['cut_in_kmh']:g} km/h, {c['long_dist']:g} m, "
+                f"{c['lat_vel']:g} m/s")
+
+    progress(f"traces: {text(paper.PROFILE_CASE)} for every model; {text(case)} for "
+             "CC_human_driver and DBN")
     cases = pd.DataFrame([paper.PROFILE_CASE, case])
     profiles, speed = [], []
     for model in models:

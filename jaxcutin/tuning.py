@@ -97,7 +97,7 @@ def label_loss(p: dbn.DBNParams, samples: calibrate.Samples):
 
 def check_args(objective: str, steps: int, lr: float) -> None:
     if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {list(OBJECTIVES)}; got {objective!r}")
+        raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}; got {objective!r}")
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps must be a whole number >= 1; got {steps!r}")
     if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):

@@ -58,9 +58,15 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     "args, message",
     [
         (["sweep", "--models", "FSM,Foo"], "unknown model 'Foo'"),
-        (["sweep", "--scenario", "merge"], "scenario must be one of"),
-        (["sweep", "--range", "medium"], "speed_range must be one of 'low', 'high', 'all'"),
-        (["sweep", "--dtype", "float16"], "dtype must be one of"),
+        (["sweep", "--scenario", "merge"],
+         "--scenario must be one of cut_in, cut_out, car_following; got 'merge'"),
+        (["sweep", "--range", "medium"], "--range must be one of low, high, all; got 'medium'"),
+        (["sweep", "--dtype", "float16"], "--dtype must be one of float64, float32"),
+        (["sweep", "--protocol", "half"], "--protocol must be one of jrc, full"),
+        (["sweep", "--models", "Foo"], "--models: unknown model 'Foo'"),
+        (["one-case", "--model", "Foo", "--ego-speed", "50"], "--model: unknown model 'Foo'"),
+        (["tune", "--objective", "x", "--out", "p.json"], "--objective must be one of labels"),
+        (["tune", "--steps", "0", "--out", "p.json"], "--steps must be a whole number >= 1"),
         (["one-case", "--model", "RSS", "--ego-speed", "-3", "--cut-in-speed", "1",
           "--lateral-speed", "1", "--front-distance", "3"], "--ego-speed (ego_kmh) must be"),
         (["one-case", "--model", "RSS", "--ego-speed", "50", "--cut-in-speed", "60",
@@ -83,7 +89,8 @@ def test_bad_cases_file(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("ego_kmh,cut_in_kmh,long_dist,lat_vel\n60,10,-4,1\n")
     assert cli.main(["sweep", "--cases", str(bad), "--out", str(tmp_path / "o")]) == 2
-    assert "long_dist must be finite and in [0, 1000] m; row 0" in capsys.readouterr().err
+    assert (f"long_dist must be finite and in [0, 1000] m; line 2 of {bad} has -4.0"
+            in capsys.readouterr().err)  # the CSV file's own line (header: line 1)
     assert cli.main(["sweep", "--cases", str(tmp_path / "nope.csv"), "--out", str(tmp_path)]) == 2
     assert "no such file" in capsys.readouterr().err
 
@@ -229,3 +236,12 @@ def test_written_files_get_the_umask_permissions(tmp_path, cases_file):
         assert (path.stat().st_mode & 0o777) == 0o600
     finally:
         os.umask(old)
+
+
+def test_one_case_out_into_a_missing_folder_is_an_error(tmp_path, capsys):
+    target = tmp_path / "nope" / "t.csv"
+    assert cli.main(["one-case", "--model", "RSS", "--ego-speed", "50", "--cut-in-speed", "10",
+                     "--lateral-speed", "1", "--front-distance", "20", "--out",
+                     str(target)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "nope").exists()

@@ -35,7 +35,7 @@ def test_grids():
         (70, 10), (70, 40), (90, 10)]
     with pytest.raises(ValueError, match="speed_range"):
         scenario.grid_frame("medium")
-    with pytest.raises(ValueError, match="'low', 'high', 'all'"):
+    with pytest.raises(ValueError, match="low, high, all"):
         scenario.SCENARIO.grid_names("fast")
 
 

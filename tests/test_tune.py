@@ -56,8 +56,8 @@ def test_nan_loss_stops_and_names_the_step():
 @pytest.mark.parametrize("args, message", [
     (["--objective", "speed"], "objective must be one of"),
     (["--steps", "0"], "steps must be a whole number >= 1"),
-    (["--lr", "-1"], "learning rate must be a finite number > 0"),
-    (["--lr", "nan"], "learning rate must be"),
+    (["--lr", "-1"], "--lr must be a finite number > 0"),
+    (["--lr", "nan"], "--lr must be"),
 ])
 def test_tune_bad_arguments(tmp_path, capsys, args, message):
     out = tmp_path / "p.json"

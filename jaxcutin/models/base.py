@@ -91,6 +91,9 @@ class SafetyModel:
     writes_fuzzy: bool = False  # PFS/CFS are model outputs (FSM)
     reads_prev_speed: bool = False  # the check reads ``Obs.ego_v_prev_mps`` (FSM)
     stops_early: bool = False  # ``Check.stop`` may end a case (CC_human_driver, DBN)
+    # check and react write their decisions through jaxcutin.ops, so jaxcutin.relaxed
+    # can run them smoothly (CC_human_driver, DBN)
+    smooth: bool = False
     # the lane scenarios' initial gap ``initial_gap_m(params, v_mps)`` (host, numpy);
     # None where JRC-FSM defines none for the model
     initial_gap_m: Callable[[Any, Any], Any] | None = None

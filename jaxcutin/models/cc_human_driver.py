@@ -105,6 +105,6 @@ def initial_gap_m(p: CCParams, v_mps):
 MODEL = SafetyModel(
     "CC_human_driver", CCParams, init,
     {"cut_in": check, "cut_out": lane_check, "car_following": lane_check}, react,
-    stops_early=True, initial_gap_m=initial_gap_m, colour="tab:red", marker="^",
+    stops_early=True, smooth=True, initial_gap_m=initial_gap_m, colour="tab:red", marker="^",
     source="UN Regulation No. 157, Annex 4, Appendix 3 (JRC-FSM utility/models.py)",
 )

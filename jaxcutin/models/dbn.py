@@ -228,7 +228,8 @@ def describe_trace(df, p: DBNParams) -> list[str]:
 # chunks of 1,024 cases keep the filter's window in cache (measured: 3.9 s instead of
 # 6.1 s for both grids; the baselines get slower in chunks, so they run unchunked)
 MODEL = SafetyModel(
-    "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, batch_chunk=1024,
+    "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, smooth=True,
+    batch_chunk=1024,
     explain=explain, describe_trace=describe_trace, colour="black", marker="x",
     source="Talluri, Madsen, Weidl, Enhancing Safety Standards in Automated Systems Using "
            "Dynamic Bayesian Networks (jaxcutin.paper)",

@@ -29,7 +29,7 @@ def get(name: str) -> Scenario:
     try:
         return REGISTRY[name]
     except KeyError:
-        raise ValueError(f"scenario must be one of {list(REGISTRY)}; got {name!r}") from None
+        raise ValueError(f"scenario must be one of {', '.join(REGISTRY)}; got {name!r}") from None
 
 
 __all__ = ["REGISTRY", "Scenario", "get", "register"]

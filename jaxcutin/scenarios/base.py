@@ -1,5 +1,11 @@
 """What a scenario is: the small protocol every scenario module implements.
 
+Every scenario's per-case leaves (a pytree dataclass of ``(n,)`` arrays) hold at
+least ``ego_v_mps`` (the ego's plan), ``freq_hz``, ``follow_accel_mps2``, ``one``
+(ones: see ``engine.compute_once``) and ``stop_ok`` (the protocol: a model may end
+the case early; replaced per sweep with ``dataclasses.replace``); the rest is the
+scenario's own.
+
 A scenario owns its cases (columns, ranges, grids, the per-case leaves), the other
 vehicles' motion, what the ego observes, when its loop ends, and its outputs (result
 columns, JRC-FSM's file layout, crash-map panels). The engine
@@ -37,15 +43,6 @@ import pandas as pd
 
 # (low, high, low inclusive, high inclusive)
 Range = tuple[float, float, bool, bool]
-
-
-def interval_text(bounds: Range) -> str:
-    lo, hi, lo_in, hi_in = bounds
-
-    def end(x):
-        return "inf" if np.isinf(x) else f"{x:g}"
-
-    return f"{'[' if lo_in else '('}{end(lo)}, {end(hi)}{']' if hi_in else ')'}"
 
 
 def check_columns(df: pd.DataFrame, ranges: Mapping, units: Mapping) -> pd.DataFrame:
@@ -127,7 +124,7 @@ class Scenario:
             return self.grids
         if grid in self.grids:
             return (grid,)
-        allowed = ", ".join(repr(g) for g in (*self.grids, "all"))
+        allowed = ", ".join((*self.grids, "all"))
         raise ValueError(f"speed_range must be one of {allowed}; got {grid!r}")
 
     def case_frame(self, grid: str = "all", cases: pd.DataFrame | None = None) -> pd.DataFrame:
@@ -153,6 +150,40 @@ class Scenario:
     def static(self, cases) -> object:
         """What fixes the scan's shape for ``cases`` (hashable; part of the compile key)."""
         return None
+
+    # ---- kernel (pure, one case's scalars; see the module docstring) -------------------
+    def start(self, c, static):
+        """``(ego_x0_m, world, n_lead, lead_xs)``: the ego's first sample, the scenario's
+        own state, and a lead-in phase (its length and per-index inputs; ``0, None``)."""
+        raise NotImplementedError
+
+    def n_steps(self, static) -> int:
+        """Loop indices of the whole scan, the lead-in included."""
+        raise NotImplementedError
+
+    def observe(self, c, carry, k, lead):
+        """The :class:`~jaxcutin.engine.Scene` at index ``k``. Its ``ttc_s`` must be given
+        exactly when :attr:`measures_ttc` is set; ``active`` must imply the case has not
+        ended (``~carry.done``), and ``ends`` must not fire with the model's stop."""
+        raise NotImplementedError
+
+    def advance(self, c, carry, scene, hit, k, lead, model):
+        """``(world, plan)``: the scenario's state at ``k + 1`` and the ego's ``(x, v)``
+        plan where the model does not drive it (None: the model always drives)."""
+        raise NotImplementedError
+
+    def fold_surrogates(self, carry, scene, chk, keep):
+        """``(cfs, pfs)``: how FSM's surrogates of this step enter the outputs (``keep``:
+        the step counts for the maxima)."""
+        raise NotImplementedError
+
+    def row(self, c, carry, new, scene, chk, base: dict) -> dict:
+        """The trace row: ``base`` holds the engine's columns."""
+        raise NotImplementedError
+
+    def outcome(self, world) -> dict:
+        """The scenario's own outputs from its final state."""
+        return {}
 
     # ---- outputs ----------------------------------------------------------------------
     def result_frame(self, model, frame: pd.DataFrame, extra: Mapping, out: Mapping,

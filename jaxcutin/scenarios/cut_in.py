@@ -118,7 +118,8 @@ def grid_frame(speed_range: str) -> pd.DataFrame:
         long_dists = np.arange(1, 60, 1)
         ego_speeds, step = [10, 20, 30, 40, 50, 60], 10
     else:
-        raise ValueError(f"speed_range must be one of {SPEED_RANGES}, got {speed_range!r}")
+        raise ValueError(f"speed_range must be one of {', '.join(SPEED_RANGES)}; got "
+                         f"{speed_range!r}")
     lat_vels = np.arange(0.0, 1.8, 0.1)  # float noise as in the reference (0.30000000000000004)
     rows = []
     for ego in ego_speeds:
@@ -155,11 +156,6 @@ def validate_cases(df: pd.DataFrame) -> pd.DataFrame:
             f"ego_kmh={float(out['ego_kmh'].iloc[row])!r}"
         )
     return out
-
-
-def validate_one(**values: float) -> None:
-    """Check one case given as keyword values of :data:`CASE_COLUMNS`."""
-    validate_cases(pd.DataFrame({k: [v] for k, v in values.items()}))
 
 
 def lead_in_length(lat_vel: np.ndarray, freq_hz: float = FREQ_HZ) -> np.ndarray:
@@ -311,10 +307,6 @@ def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
     ttc_lat = jnp.minimum(headway_lat / rel_lat, MAX_TTC_S)
     ttc_lat = jnp.where(headway_lat < 0, 0.0, ttc_lat)
     return jnp.maximum(ttc_lon, ttc_lat)
-
-
-def _dtype_name(x) -> str:
-    return np.asarray(x).dtype.name
 
 
 class CutIn(Scenario):
