@@ -1,7 +1,7 @@
 """The comparisons and branches of the models' and the engine's code: exact, or smooth.
 
-The engine, the cut-in scenario and the models that declare ``smooth`` (CC_human_driver
-and the DBN) write every decision that depends on a model's parameters (or on the
+The engine, the cut-in scenario and the models that declare ``smooth`` (every model
+but FSM) write every decision that depends on a model's parameters (or on the
 ego's motion, which they change) through :func:`current`: ``ops.gt(a, b)``,
 ``ops.where(c, x, y)``, ``ops.py_min(a, b)`` and the like. Normally that is
 :data:`EXACT`, which returns exactly what ``a > b``, ``jnp.where`` and the reference's

@@ -12,7 +12,8 @@ for the reaction counter), every branch a mixture weighted by it, every ``min``,
 end of a case under ``jrc``) a probability. The ego's speed, the model's state and
 a soft crash (the probability of at least one overlapping step) are then smooth in
 the model's parameters. At ``tau = 0`` the same code runs with the exact operations:
-it is the hard simulator, case for case (tested for the DBN and CC_human_driver; a
+it is the hard simulator, case for case (tested for the DBN, CC_human_driver, RSS and
+Reg157; a
 model whose code divides by a parameter may differ in the last bit, since the
 parameters are broadcast inside the compiled program here); as ``tau`` falls the
 relaxed outcomes approach it (:func:`agreement`). Models that declare

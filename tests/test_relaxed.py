@@ -70,3 +70,21 @@ def test_the_relaxation_is_the_models_own_code(cases):
     g = float(jax.grad(loss)(2.0))
     fd = (float(loss(2.0 + 1e-5)) - float(loss(2.0 - 1e-5))) / 2e-5
     assert g < 0 and g == pytest.approx(fd, rel=1e-4)  # a longer critical TTC: fewer crashes
+
+
+@pytest.mark.parametrize("model", ["RSS", "Reg157"])
+def test_other_smooth_models_relax_exactly_at_zero_temperature(cases, model):
+    c = relaxed.cases(cases, "full")
+    p = jaxcutin.models.get(model).params_cls()
+    hard = jaxcutin.sweep(models=[model], cases=cases, protocol="full")
+    out = relaxed.run(c, p, 0.0, model=model)
+    np.testing.assert_array_equal(np.asarray(out.crash) > 0.5, hard["crash"].to_numpy())
+    np.testing.assert_allclose(np.asarray(out.peak_decel), hard["peak_decel_mps2"], atol=1e-9)
+    soft = relaxed.run(c, p, 0.01, model=model)
+    assert np.mean((np.asarray(soft.crash) > 0.5) == hard["crash"].to_numpy()) >= 0.99
+
+
+def test_a_model_not_written_with_ops_is_refused(cases):
+    with pytest.raises(ValueError, match="FSM is not written with jaxcutin.ops"):
+        relaxed.run(relaxed.cases(cases.iloc[:5]), jaxcutin.models.fsm.FSMParams(), 0.1,
+                    model="FSM")

@@ -92,7 +92,7 @@ class SafetyModel:
     reads_prev_speed: bool = False  # the check reads ``Obs.ego_v_prev_mps`` (FSM)
     stops_early: bool = False  # ``Check.stop`` may end a case (CC_human_driver, DBN)
     # check and react write their decisions through jaxcutin.ops, so jaxcutin.relaxed
-    # can run them smoothly (CC_human_driver, DBN)
+    # can run them smoothly (all built-in models but FSM)
     smooth: bool = False
     # the lane scenarios' initial gap ``initial_gap_m(params, v_mps)`` (host, numpy);
     # None where JRC-FSM defines none for the model

@@ -19,6 +19,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
+from .. import ops
 from .base import (
     BrakeState,
     Check,
@@ -29,7 +30,6 @@ from .base import (
     ego_ahead,
     lat_gap_m,
     lon_gap_m,
-    py_max,
 )
 
 
@@ -54,21 +54,25 @@ def init(p: Reg157Params) -> BrakeState:
 
 
 def check(p: Reg157Params, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
+    op = ops.current()
     dv = o.ego_v_mps - o.cut_vx_mps
-    ttc = jnp.abs(lon_gap_m(o) / dv)
     limit = dv / (2 * p.max_decel_mps2) + p.reaction_time_s + p.ttc_margin_s
-    safe = ego_ahead(o) | (lat_gap_m(o) > p.lat_safe_dist_m) | (ttc > limit)
+    # |gap / dv| > limit, the time gap (written |(|gap| / dv)|: the same value)
+    large_ttc = op.ratio_gt(lon_gap_m(o), dv, limit)
+    safe = op.or_(op.or_(ego_ahead(o), lat_gap_m(o) > p.lat_safe_dist_m), large_ttc)
     zero = jnp.zeros_like(o.ego_v_mps)
     return Check(safe=safe, stop=jnp.zeros_like(safe), cfs=zero, pfs=zero), state
 
 
 def react(p: Reg157Params, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    op = ops.current()
     running, counted = count_down(state, o)
-    v_brake = py_max(o.ego_v_mps - p.max_decel_mps2 / o.freq_hz, 0.0)
-    return jnp.where(running, o.ego_v_mps, v_brake), counted
+    v_brake = op.py_max(o.ego_v_mps - p.max_decel_mps2 / o.freq_hz, 0.0)
+    return op.where(running, o.ego_v_mps, v_brake), counted
 
 
 MODEL = SafetyModel(
-    "Reg157", Reg157Params, init, {"cut_in": check}, react, colour="tab:purple", marker="D",
+    "Reg157", Reg157Params, init, {"cut_in": check}, react, smooth=True, colour="tab:purple",
+    marker="D",
     source="UN Regulation No. 157, paragraph 5.2.5.2 (JRC-FSM utility/models.py)",
 )

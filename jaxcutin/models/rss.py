@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import ops
 from .base import (
     BrakeState,
     Check,
@@ -84,16 +85,19 @@ def check(p: RSSParams, state: BrakeState, o: Obs) -> tuple[Check, BrakeState]:
         + jnp.abs((2 * v_lat + a_lat * rt) * rt / 2)
         + (v_lat + a_lat * rt) ** 2 / (2 * a_lat)
     )
-    unsafe = ~ego_ahead(o) & (lon_gap_m(o) < d_lon) & (lat_gap_m(o) < d_lat)
+    op = ops.current()
+    unsafe = op.and_(op.and_(op.not_(ego_ahead(o)), op.lt(lon_gap_m(o), d_lon)),
+                     lat_gap_m(o) < d_lat)
     zero = jnp.zeros_like(o.ego_v_mps)
-    return Check(safe=~unsafe, stop=jnp.zeros_like(unsafe), cfs=zero, pfs=zero), state
+    return Check(safe=op.not_(unsafe), stop=jnp.zeros_like(unsafe), cfs=zero, pfs=zero), state
 
 
 def react(p: RSSParams, state: BrakeState, o: Obs, c: Check) -> tuple[jax.Array, BrakeState]:
+    op = ops.current()
     running, counted = count_down(state, o)
     decel, v_brake = jerk_limited_brake(state, o, p.jerk_mps3, p.max_decel_mps2)
-    new = BrakeState(jnp.where(running, state.decel_mps2, decel), counted.rt_left_s)
-    return jnp.where(running, o.ego_v_mps, v_brake), new
+    new = BrakeState(op.where(running, state.decel_mps2, decel), counted.rt_left_s)
+    return op.where(running, o.ego_v_mps, v_brake), new
 
 
 def initial_gap_m(p: RSSParams, v_mps):
@@ -111,7 +115,7 @@ def initial_gap_m(p: RSSParams, v_mps):
 
 MODEL = SafetyModel(
     "RSS", RSSParams, init, {"cut_in": check, "cut_out": check, "car_following": check}, react,
-    initial_gap_m=initial_gap_m, colour="tab:green", marker="s",
+    smooth=True, initial_gap_m=initial_gap_m, colour="tab:green", marker="s",
     source="Shalev-Shwartz, Shammah, Shashua, arXiv:1708.06374 (2017) (JRC-FSM "
            "utility/models.py)",
 )
