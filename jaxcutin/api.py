@@ -171,7 +171,7 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
     scenario_models(scenario, [model])
     check_protocol(protocol, scenario)
     params = check_params([model], {model: params} if params is not None else None)[model]
-    frame = scn.validate(cases).reset_index(drop=True)
+    frame = scn.case_frame(cases=cases)
     execute, extra = prepare(scenario, model, frame, params, dtype, protocol, trace=True)
     out, rows = execute()
     rows = {k: np.asarray(v) for k, v in rows.items()}
@@ -181,17 +181,8 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
         "case": np.repeat(np.arange(n), n_steps), "step": steps,
         "time_s": steps / cut_in.FREQ_HZ, **{k: v.reshape(-1) for k, v in rows.items()},
     })
-    if "valid" in df.columns:  # cut-in: every index the reference's arrays hold
-        df = df[df.pop("valid")].reset_index(drop=True)
-        decel = df["decel_mps2"].where(df["active"], 0.0)
-        jerk = decel.groupby(df["case"]).diff().fillna(decel) * cut_in.FREQ_HZ
-        df["jerk_mps3"] = jerk.where(df["active"])
-        df["decel_mps2"] = df["decel_mps2"].where(df["active"])
-        frame = frame.assign(speed_range="custom")[["speed_range", *scn.case_columns]]
-    else:  # the lane scenarios: the steps their loop ran
-        df = df[df["active"]].reset_index(drop=True)
     outcomes = scn.result_frame(model_registry.get(model), frame, extra, out, protocol)
-    return df, outcomes
+    return scn.trace_frame(df), outcomes
 
 
 def trace(
@@ -238,6 +229,11 @@ def summary(results: pd.DataFrame, scenario: str | None = None) -> pd.DataFrame:
     cut-in speed: cases, crashes, crash %, mean minTTC of the non-crashes; lane
     scenarios: per model and velocity). ``scenario`` defaults to the sweep's own."""
     return scenarios.get(scenario or results.attrs.get("scenario", "cut_in")).summary(results)
+
+
+def models_of(results: pd.DataFrame) -> list[str]:
+    """The models of a result frame, in its order."""
+    return list(results["model"].unique())
 
 
 def pair(results: pd.DataFrame, ego: float, cut: float, model: str | None = None):

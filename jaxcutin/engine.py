@@ -29,6 +29,7 @@ The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -196,7 +197,11 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
         "safe": chk.safe, "safe_after": op.not_(new.was_unsafe), "crash_after": new.crash,
         "cfs": chk.cfs, "pfs": chk.pfs,
     }
-    return new, {**scn.row(c, carry, new, scene, chk, base), **explained}
+    # an OrderedDict keeps the scenario's column order through jit (a dict's keys come
+    # back sorted); the model's own columns follow, by name
+    row = OrderedDict(scn.row(c, carry, new, scene, chk, base))
+    row.update((k, explained[k]) for k in sorted(explained))
+    return new, row
 
 
 def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):

@@ -14,7 +14,7 @@ import pandas as pd
 
 from . import models as model_registry
 from . import paper
-from .api import pair
+from .api import models_of, pair
 from .io import replace_atomic
 from .models import dbn
 
@@ -31,9 +31,6 @@ def style(model: str) -> tuple[str, str]:
     return SPARE_COLOURS[spare.index(model) % len(SPARE_COLOURS)], m.marker
 
 
-def models_of(results: pd.DataFrame) -> list[str]:
-    """The models of a frame, in its order (the paper's five first, then plugins)."""
-    return list(results["model"].unique())
 
 
 def _plt():

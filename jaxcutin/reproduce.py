@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from . import api, io, paper
-from .api import pair
+from .api import models_of, pair
 from .models import dbn
 
 
@@ -97,11 +97,6 @@ def avoided_without_braking(results: pd.DataFrame, ego=None, cut=None) -> tuple[
 
 # ---- tables ------------------------------------------------------------------------------
 
-def _models(results: dict) -> list[str]:
-    """The models of a run (the paper's five first, then any plugin models)."""
-    return list(next(iter(results.values()))["model"].unique())
-
-
 def crash_percentage(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
     """Table "Crash Percentage by Models": model x speed range x protocol (the paper's
     numbers empty for models it does not have)."""
@@ -109,7 +104,7 @@ def crash_percentage(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
     ref = printed[printed["table"] == "crash_percentage"].set_index(["model", "speed_range"])
     for protocol, res in results.items():
         table = api.crash_table(res)
-        for model in _models(results):
+        for model in models_of(next(iter(results.values()))):
             for rng in ("low", "high"):
                 pct = float(table.loc[model, rng])
                 theirs = (float(ref.loc[(model, rng), "crash_pct"]) if (model, rng) in ref.index
@@ -137,7 +132,7 @@ def critical_scenarios(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
     for protocol, res in results.items():
         for rng, ego, cut in paper.CRITICAL:
             dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
-            for model in _models(results):
+            for model in models_of(next(iter(results.values()))):
                 n, pct, ttc = _pair_stats(res, model, ego, cut)
                 known = (model, ego, cut) in ref.index
                 p = ref.loc[(model, ego, cut)] if known else missing
@@ -270,7 +265,7 @@ def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
     av_all, nobrake_all = avoided_without_braking(runs.results["jrc"])
     av_full, nobrake_full = avoided_without_braking(runs.results["full"])
     prof = runs.profiles
-    models = _models(runs.results)
+    models = models_of(runs.results["jrc"])
     prof_crash = [m for m in models if prof.loc[prof["model"] == m, "crash_after"].any()]
     pct = tabs["crash_percentage"]
     jrc = pct[pct["protocol"] == "jrc"].set_index(["model", "speed_range"])["crash_pct"]

@@ -232,3 +232,18 @@ def test_full_protocol_ends_no_case_early():
     assert (steps_jrc.groupby("case")["active"].sum().to_numpy() <= n).all()
     with pytest.raises(ValueError, match="protocol must be one of"):
         jaxcutin.sweep(models=["RSS"], cases=cases, protocol="half")
+
+
+def test_trace_columns_keep_the_documented_order():
+    df, _ = jaxcutin.trace("DBN", 90, 10, 41, 1.7)
+    assert list(df.columns) == [
+        "step", "time_s", "active", "ego_x_m", "ego_v_mps", "cut_x_m", "cut_y_m",
+        "cut_vy_mps", "ego_v_next_mps", "decel_mps2", "model_decel_mps2", "safe",
+        "safe_after", "crash_after", "ttc_s", "gap_long_m", "gap_lat_m", "cfs", "pfs",
+        "lateral_danger", "p_le", "predicted_ahead", "safe_lat", "safe_long", "jerk_mps3"]
+    lane, _ = jaxcutin.lane_trace("cut_out", "FSM", velocity=60, front_distance=30,
+                                  lateral_velocities=-1)
+    assert list(lane.columns) == [
+        "step", "time_s", "active", "watching", "ego_x_m", "ego_v_mps", "ego_v_next_mps",
+        "ahead_x_m", "ahead_y_m", "ahead_v_mps", "gap_long_m", "safe", "crash_after",
+        "crash_front_after", "cfs", "pfs"]

@@ -122,14 +122,9 @@ def overlap(o: Obs):
     return op.and_(lat_gap_m(o) < 0, op.lt(lon_gap_m(o), 0))
 
 
-def py_min(a, b):
-    """Python's ``min(a, b)``: ``b`` only when ``b < a``."""
-    return jnp.where(b < a, b, a)
-
-
-def py_max(a, b):
-    """Python's ``max(a, b)``: ``b`` only when ``b > a``."""
-    return jnp.where(b > a, b, a)
+# Python's min and max (exact always; code that may run smooth calls ops.current()'s)
+py_min = ops.Exact.py_min
+py_max = ops.Exact.py_max
 
 
 def lat_gap_m(o: Obs):

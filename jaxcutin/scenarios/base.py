@@ -185,6 +185,10 @@ class Scenario:
         """The scenario's own outputs from its final state."""
         return {}
 
+    def trace_frame(self, df: pd.DataFrame) -> pd.DataFrame:
+        """A trace's rows as users read them (default: the steps the loop ran)."""
+        return df[df["active"]].reset_index(drop=True)
+
     # ---- outputs ----------------------------------------------------------------------
     def result_frame(self, model, frame: pd.DataFrame, extra: Mapping, out: Mapping,
                      protocol: str) -> pd.DataFrame:

@@ -435,6 +435,16 @@ class CutIn(Scenario):
     def outcome(self, world: World) -> dict:
         return {"crash_type": world.crash_type}
 
+    def trace_frame(self, df: pd.DataFrame) -> pd.DataFrame:
+        """Every index the reference's arrays hold (the last sample too, and the plan
+        after an early stop), with the deceleration and jerk of the steps that ran."""
+        df = df[df.pop("valid")].reset_index(drop=True)
+        decel = df["decel_mps2"].where(df["active"], 0.0)
+        jerk = decel.groupby(df["case"]).diff().fillna(decel) * FREQ_HZ
+        df["jerk_mps3"] = jerk.where(df["active"])
+        df["decel_mps2"] = df["decel_mps2"].where(df["active"])
+        return df
+
     # ---- outputs ----------------------------------------------------------------------
     def result_frame(self, model, frame, extra, out, protocol) -> pd.DataFrame:
         res = frame.copy()
