@@ -122,13 +122,16 @@ def _select(mask, new, old):
     return jax.tree.map(lambda a, b: op.where(mask, a, b), new, old)
 
 
-def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
+def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None):
     """Loop index ``k`` of one case: the scene at ``k`` and the control step ``k -> k+1``.
 
-    ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None.
+    ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None;
+    ``pre`` the model's pre-pass at ``k`` (``Obs.pre``), if it has one.
     """
     op = ops.current()
     scene = scn.observe(c, carry, k, lead)
+    if pre is not None:
+        scene = scene._replace(obs=scene.obs._replace(pre=pre))
     o, active, ctl = scene.obs, scene.active, scene.controlled
     min_ttc = carry.min_ttc_s
     if scene.ttc_s is not None:
@@ -204,9 +207,21 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead):
     return new, row
 
 
-def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
-    """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows."""
+def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None):
+    """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
+
+    A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
+    ``pre_at`` the pre-pass runs here, on this case's own lateral track.
+    """
     op = ops.current()
+    if model.prepass is not None and pre_at is None:
+        pre = model.prepass(params, scn.lateral_track(c, static))
+
+        def pre_at(k):
+            return jax.tree.map(lambda a: a[k], pre)
+
+    def pre_of(k):
+        return None if pre_at is None else pre_at(k)
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
     ego_x0, world, n_lead, lead_xs = scn.start(c, static)
@@ -222,11 +237,11 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
 
     def lead_body(carry, xs):
         k, lead = xs
-        new, row = step(scn, model, params, c, carry, k, lead)
+        new, row = step(scn, model, params, c, carry, k, lead, pre_of(k))
         return new, (row if trace else None)
 
     def main_body(carry, k):
-        new, row = step(scn, model, params, c, carry, k, None)
+        new, row = step(scn, model, params, c, carry, k, None, pre_of(k))
         return new, (row if trace else None)
 
     carry, rows = init, []
@@ -252,16 +267,48 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c):
 
 def batched(one, model: SafetyModel, params, cases):
     """``one(params, case)`` over every case: vmapped, in chunks of ``model.batch_chunk``
-    cases that stay in cache for models with a large state (the DBN)."""
+    cases that stay in cache for models with a large state."""
     n = jax.tree.leaves(cases)[0].shape[0]
     if model.batch_chunk and n > model.batch_chunk:
         return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=model.batch_chunk)
     return jax.vmap(one)(params, cases)
 
 
+PREPASS_CHUNK = 1024  # pre-pass cases per vmap: the DBN's filter windows stay in cache
+
+
+def prepasses(scn, model: SafetyModel, static, params, cases):
+    """The model's pre-pass on each case's lateral track: arrays ``(n, loop indices)``."""
+    def one(p, c):
+        return model.prepass(p, scn.lateral_track(c, static))
+
+    n = jax.tree.leaves(cases)[0].shape[0]
+    if n > PREPASS_CHUNK:
+        return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=PREPASS_CHUNK)
+    return jax.vmap(one)(params, cases)
+
+
+def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
+    """``one(params, (case, index))``: :func:`simulate_case` reading the pre-pass that
+    ``shared = (params, cases)`` of the representative cases gives, computed once here."""
+    pre = prepasses(scn, model, static, *shared)
+    sim = partial(simulate_case, scn, model, static, trace)
+
+    def one(p, ci):
+        c, i = ci
+        return sim(p, c, lambda k: jax.tree.map(lambda a: a[i, k], pre))
+
+    return one
+
+
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _run(scn, model: SafetyModel, static, trace: bool, params, cases):
-    return batched(partial(simulate_case, scn, model, static, trace), model, params, cases)
+def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=None):
+    """The batch; ``shared = (params, cases, index)``: the representative cases of the
+    distinct pre-pass inputs, and each case's position among them."""
+    if shared is None:
+        return batched(partial(simulate_case, scn, model, static, trace), model, params, cases)
+    one = with_shared_prepass(scn, model, static, trace, shared[:2])
+    return batched(one, model, params, (cases, shared[2]))
 
 
 def broadcast_params(params, n: int, dtype=np.float64):
@@ -293,14 +340,34 @@ def n_cases(cases) -> int:
     return int(np.shape(jax.tree.leaves(cases)[0])[0])
 
 
-def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False):
+def share_tracks(scn, model: SafetyModel, params, cases):
+    """``(representatives, index)`` of the distinct pre-pass inputs (host, numpy).
+
+    A pre-pass reads only the lateral track, which the scenario's :attr:`lateral_keys`
+    fix, and the parameters: cases equal in those, bit for bit, share one pre-pass
+    (the grids' 29,970 cut-in cases have 18 lateral speeds). ``representatives`` are
+    the first case of each distinct input, ``index`` every case's position among them.
+    ``params`` None: the parameters are the same for every case.
+    """
+    cols = [np.asarray(getattr(cases, k)) for k in scn.lateral_keys]
+    cols += [np.asarray(x) for x in jax.tree.leaves(params)]  # none for None
+    bits = np.stack([x.astype(np.float64).view(np.int64) if x.dtype.kind == "f"
+                     else x.astype(np.int64) for x in cols], axis=1)
+    _, first, index = np.unique(bits, axis=0, return_index=True, return_inverse=True)
+    return first, index.reshape(-1).astype(np.int32)
+
+
+def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
+            share: bool = True):
     """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
 
     Parameters are broadcast to per-case arrays, small batches are padded to a bucket
     (:func:`bucket_cases`), and the compiled program is cached by the scenario, the
     model, the scenario's static configuration, the batch bucket, the dtype and the
-    parameter structure. The function returns the outcome arrays (a dict of ``(n,)``)
-    for the real cases only, and with ``trace`` also the rows (a dict of ``(n, steps)``).
+    parameter structure. A model's pre-pass runs once per distinct track
+    (:func:`share_tracks`; ``share=False``: once per case). The function returns the
+    outcome arrays (a dict of ``(n,)``) for the real cases only, and with ``trace``
+    also the rows (a dict of ``(n, steps)``).
     """
     params = model.params_cls() if params is None else params
     n = n_cases(cases)
@@ -308,14 +375,21 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False):
     n_pad = bucket_cases(n)
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
+    shared, n_shared = None, 0
+    if model.prepass is not None and share:
+        first, index = share_tracks(scn, model, p, c)
+        n_shared = bucket_cases(len(first))
+        first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
+        shared = (jax.tree.map(lambda x: x[first], p), jax.tree.map(lambda x: x[first], c),
+                  index)
     static = (scn, model, scn.static(cases), bool(trace))
-    key = (*static, n_pad, dtype.name, jax.tree.structure(p))
+    key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p))
     fn = _COMPILED.get(key)
     if fn is None:
-        fn = _COMPILED[key] = _run.lower(*static, p, c).compile()
+        fn = _COMPILED[key] = _run.lower(*static, p, c, shared).compile()
 
     def execute():
-        return jax.tree.map(lambda x: x[:n], fn(p, c))
+        return jax.tree.map(lambda x: x[:n], fn(p, c, shared))
 
     return execute
 

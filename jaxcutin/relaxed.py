@@ -71,7 +71,11 @@ def run(c: sc.CutInCases, p, tau: float, model: str = "DBN") -> Outcome:
         # filter), so its derivatives are not carried through every step (measured: a
         # value-and-gradient step over the training grid 11.0 s -> 2.2 s)
         m = _never_stops(m)
-    return _run(c, p, float(tau), m, scn.static(c))
+    shared = None
+    if m.prepass is not None:  # one pre-pass per distinct lateral track (engine.prepare)
+        first, index = engine.share_tracks(scn, m, None, c)
+        shared = (jax.tree.map(lambda x: np.asarray(x)[first], c), index)
+    return _run(c, p, float(tau), m, scn.static(c), shared)
 
 
 @functools.cache
@@ -80,16 +84,24 @@ def _never_stops(model):
 
 
 @partial(jax.jit, static_argnames=("tau", "model", "static"))
-def _run(c, p, tau: float, model, static) -> Outcome:
+def _run(c, p, tau: float, model, static, shared=None) -> Outcome:
     scn = scenarios.get("cut_in")
-    n = c.ego_v_mps.shape[0]
     dtype = c.ego_v_mps.dtype
-    per_case = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,)), p)
-    one = partial(engine.simulate_case, scn, model, static, False)
+
+    def per_case(n):
+        return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,)), p)
+
     with ops.smooth(tau) if tau else contextlib.nullcontext():
         # one vmap over every case: the engine's chunks (lax.map) measured slower here,
         # 3.0 s against 2.2 s a value-and-gradient step on the training grid
-        out = jax.vmap(one)(per_case, c)
+        if shared is None:
+            one = partial(engine.simulate_case, scn, model, static, False)
+            out = jax.vmap(one)(per_case(c.ego_v_mps.shape[0]), c)
+        else:
+            reps, index = shared
+            one = engine.with_shared_prepass(scn, model, static, False,
+                                             (per_case(reps.ego_v_mps.shape[0]), reps))
+            out = jax.vmap(one)(per_case(c.ego_v_mps.shape[0]), (c, index))
     return Outcome(crash=out["crash"].astype(dtype), decel_sq=out.get("decel_sq"),
                    peak_decel=out["peak_decel_mps2"])
 

@@ -55,6 +55,17 @@ class Obs(NamedTuple):
     freq_hz: jax.Array
     cut_length_m: jax.Array  # the other vehicle's (JRC-FSM's stopped car is 5 m long)
     cut_width_m: jax.Array
+    # the model's open-loop pre-pass at this index (``SafetyModel.prepass``), else None
+    pre: Any = None
+
+
+class LateralTrack(NamedTuple):
+    """The watched vehicle's lateral motion at every loop index, open loop (arrays over
+    the indices of one case): what a model's pre-pass reads (:attr:`SafetyModel.prepass`)."""
+
+    y_m: jax.Array
+    vy_mps: jax.Array
+    width_m: jax.Array
 
 
 class Check(NamedTuple):
@@ -98,6 +109,12 @@ class SafetyModel:
     # None where JRC-FSM defines none for the model
     initial_gap_m: Callable[[Any, Any], Any] | None = None
     batch_chunk: int = 0  # > 0: simulate the cases in chunks of this size (large states)
+    # open-loop work done before the closed loop: ``prepass(params, LateralTrack)`` -> a
+    # pytree of arrays over loop indices, of which the check reads index k as ``Obs.pre``.
+    # For what depends only on the watched vehicle's lateral motion, which no model
+    # changes (the DBN's filter of lateral evidence): the engine runs it once per
+    # distinct track and parameter set (:func:`jaxcutin.engine.prepare`)
+    prepass: Callable[[Any, LateralTrack], Any] | None = None
     # named per-step values for traces (one-case): ``explain(state) -> {column: value}``
     explain: Callable[[Any], dict] | None = None
     # one-case's explanation of a trace: ``describe_trace(trace frame, params) -> lines``

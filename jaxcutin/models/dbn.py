@@ -9,9 +9,11 @@ and in the README. Per step (10 Hz):
   its lateral speed ``V``; each read into its measured node's nearest bin;
 * ``P(LE | evidence so far)``: the exact forward filter of the LE network
   (:mod:`jaxcutin.lateral_evidence.le_network`) on a moving window of its hidden (dy0, V)
-  grid; the window's belief is part of the model state. ``slices = K > 0``
-  filters only the last K slices instead (the paper's network has 15; K times
-  the cost);
+  grid. The evidence is the cut-in car's lateral motion, which no model changes, so
+  the filter runs before the closed loop, as the model's pre-pass
+  (:func:`prepass`), over the scenario's lateral track: once per distinct track and
+  parameter set (the grids' 29,970 cases have 18). ``slices = K > 0`` filters only
+  the last K slices instead (the paper's network has 15; K times the cost);
 * ``Safe_lat`` (deterministic): lateral clearance
   ``|y_ego - y_cut| - w_ego / 2 - w_cut / 2 > 0``;
 * ``Safe`` (deterministic): ``|gap_long / (v_ego - v_cut)| > critical_ttc``, with
@@ -107,14 +109,6 @@ def network(p: DBNParams):
 
 class DBNState(NamedTuple):
     brake: cc.BrakeState  # CC_human_driver's reaction state
-    # (P2 over the dy0 bins, P1 over the V bins): LE's CPD for this case
-    le_factors: tuple[jax.Array, jax.Array]
-    belief: jax.Array  # the filter's window over (dy0, V) (slices = 0)
-    dy0_at: jax.Array
-    v_at: jax.Array
-    seen: jax.Array  # slices filtered so far
-    last_dy0: jax.Array  # slices = K: the last K evidence indices, oldest first
-    last_v: jax.Array
     # what this step decided, for one-case explanations
     p_le: jax.Array
     safe_lat: jax.Array
@@ -124,18 +118,11 @@ class DBNState(NamedTuple):
 
 
 def init(p: DBNParams) -> DBNState:
-    _, sup = network(p)
     like = jnp.asarray(p.threshold)
-    w = le.window_start(sup, like.dtype)
-    k = max(int(p.slices), 1)
     false = ops.current().false(like.dtype)
     return DBNState(
-        brake=cc.init(p.cc),
-        le_factors=tuple(f.astype(like.dtype) for f in le.sigmoid_factors(p, GRID)),
-        belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=jnp.int32(0),
-        last_dy0=jnp.zeros((k,), jnp.int32), last_v=jnp.zeros((k,), jnp.int32),
-        p_le=jnp.zeros_like(like), safe_lat=jnp.array(False), safe_long=false,
-        predicted_ahead=false, lateral_danger=false,
+        brake=cc.init(p.cc), p_le=jnp.zeros_like(like), safe_lat=jnp.array(False),
+        safe_long=false, predicted_ahead=false, lateral_danger=false,
     )
 
 
@@ -151,19 +138,38 @@ def evidence(p: DBNParams, cut_y_m, cut_width_m, cut_vy_mps):
             le.evidence_index(cut_vy_mps, GRID.v_mess))
 
 
-def _filter(p: DBNParams, s: DBNState, o: Obs) -> DBNState:
+def prepass(p: DBNParams, track) -> jax.Array:
+    """``P(LE | evidence up to index k)`` at every loop index of a case: the filter on the
+    cut-in car's lateral track, which no model changes, run before the closed loop (once
+    per distinct track and parameter set; :func:`jaxcutin.engine.prepare`).
+
+    Slice ``k`` reads the evidence at index ``k``, as a filter inside the loop would from
+    the first index on; after a case ends its values are not read.
+    """
     c, sup = network(p)
-    dtype = s.belief.dtype  # the sweep's (float32 runs keep float32 tables)
+    dtype = jnp.asarray(p.threshold).dtype  # the sweep's (float32 runs keep float32 tables)
     c = jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, c)
-    e_d, e_v = evidence(p, o.cut_y_m, o.cut_width_m, o.cut_vy_mps)
+    factors = tuple(f.astype(dtype) for f in le.sigmoid_factors(p, GRID))
+    e_d, e_v = evidence(p, track.y_m, track.width_m, track.vy_mps)
     if p.slices:
-        last_d = jnp.concatenate([s.last_dy0[1:], e_d[None]])
-        last_v = jnp.concatenate([s.last_v[1:], e_v[None]])
-        p_le = le.sliding_filter(sup, c, last_d, last_v, s.seen + 1, s.le_factors)
-        return s._replace(seen=s.seen + 1, last_dy0=last_d, last_v=last_v, p_le=p_le)
-    w, p_le = le.window_update(sup, c, le.WindowBelief(s.belief, s.dy0_at, s.v_at),
-                               s.seen > 0, e_d, e_v, s.le_factors)
-    return s._replace(belief=w.belief, dy0_at=w.dy0_at, v_at=w.v_at, seen=s.seen + 1, p_le=p_le)
+        k = int(p.slices)
+
+        def last_k(carry, xs):
+            last_d, last_v, seen = carry
+            last_d = jnp.concatenate([last_d[1:], xs[0][None]])
+            last_v = jnp.concatenate([last_v[1:], xs[1][None]])
+            p_le = le.sliding_filter(sup, c, last_d, last_v, seen + 1, factors)
+            return (last_d, last_v, seen + 1), p_le
+
+        zeros = jnp.zeros((k,), jnp.int32)
+        return jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
+
+    def window(w, xs):
+        started, ed, ev = xs
+        return le.window_update(sup, c, w, started, ed, ev, factors)
+
+    started = jnp.arange(e_d.shape[0]) > 0
+    return jax.lax.scan(window, le.window_start(sup, dtype), (started, e_d, e_v))[1]
 
 
 def predicted_ahead(p: DBNParams, o: Obs):
@@ -179,7 +185,7 @@ def predicted_ahead(p: DBNParams, o: Obs):
 
 def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
     op = ops.current()
-    s = _filter(p, s, o)
+    s = s._replace(p_le=o.pre)  # P(LE) at this index, from the pre-pass
     safe_long = cc.large_ttc(p.cc, o)  # CC_human_driver's Safe: TTC above the critical
     safe_lat = lat_gap_m(o) > 0
     ahead_then = predicted_ahead(p, o)
@@ -225,11 +231,9 @@ def describe_trace(df, p: DBNParams) -> list[str]:
                     "predicted_ahead, lateral_danger, safe"]
 
 
-# chunks of 1,024 cases keep the filter's window in cache (measured: 3.9 s instead of
-# 6.1 s for both grids; the baselines get slower in chunks, so they run unchunked)
 MODEL = SafetyModel(
     "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, smooth=True,
-    batch_chunk=1024,
+    prepass=prepass,
     explain=explain, describe_trace=describe_trace, colour="black", marker="x",
     source="Talluri, Madsen, Weidl, Enhancing Safety Standards in Automated Systems Using "
            "Dynamic Bayesian Networks (jaxcutin.paper)",

@@ -69,7 +69,7 @@ class LaneScenario(Scenario):
                     if self.name in m.checks and m.initial_gap_m is not None]
             return (f"{model.name} has no {self.name} check (JRC-FSM compares "
                     f"{', '.join(lane)} there)")
-        return None
+        return super().supports(model)
 
     def start(self, c, static):
         return c.ego_v_mps / c.freq_hz, self.start_world(c), 0, None

@@ -104,6 +104,9 @@ class Scenario:
     map_label: str = "crash %"
     map_panels_per_row: int = 0  # 0: every panel in one row
     map_annotate: bool = False  # write each cell's value (and scale the colours to the data)
+    # the case leaves that fix the watched vehicle's lateral motion (:meth:`lateral_track`);
+    # None: the scenario has no open-loop lateral track (models with a pre-pass cannot run)
+    lateral_keys: tuple[str, ...] | None = None
 
     def __hash__(self) -> int:
         return id(self)
@@ -141,6 +144,8 @@ class Scenario:
         """None if ``model`` can run here, else the reason it cannot (one line)."""
         if self.name not in model.checks:
             return f"{model.name} has no {self.name} check"
+        if model.prepass is not None and self.lateral_keys is None:
+            return f"{model.name} reads a lateral track, which {self.name} does not give"
         return None
 
     def make_cases(self, frame: pd.DataFrame, model, params, dtype):
@@ -170,6 +175,12 @@ class Scenario:
     def advance(self, c, carry, scene, hit, k, lead, model):
         """``(world, plan)``: the scenario's state at ``k + 1`` and the ego's ``(x, v)``
         plan where the model does not drive it (None: the model always drives)."""
+        raise NotImplementedError
+
+    def lateral_track(self, c, static):
+        """:class:`~jaxcutin.models.base.LateralTrack`: the watched vehicle's lateral
+        position, speed and width at every loop index, bit for bit what :meth:`observe`
+        gives, computed open loop from the leaves :attr:`lateral_keys` alone."""
         raise NotImplementedError
 
     def fold_surrogates(self, carry, scene, chk, keep):

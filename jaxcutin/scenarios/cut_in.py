@@ -50,7 +50,7 @@ import pandas as pd
 from .. import models as model_registry
 from .. import ops
 from ..engine import Scene, compute_once
-from ..models.base import Obs, lat_gap_m, py_max
+from ..models.base import LateralTrack, Obs, lat_gap_m, py_max
 from .base import Scenario, check_columns
 
 LENGTH_M = 4.3
@@ -292,6 +292,14 @@ def cut_in_state(c: CutInCases, lead: LeadSample | None, w: World, k):
     return x, y, vy
 
 
+def _next_sum_y(c: CutInCases, sum_y, k):
+    """The running sum of the cut-in car's lateral speeds after index ``k``."""
+    lat_next = jnp.where(
+        k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
+    )
+    return jnp.where(k >= c.lead_len, sum_y + lat_next, sum_y)
+
+
 def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
     """The reference's post-loop 2-D TTC of one sample (capped, with its special values)."""
     l, w = c.length_m, c.width_m
@@ -329,6 +337,9 @@ class CutIn(Scenario):
     map_label = "crash % over long_dist x lat_vel"
     map_panels_per_row = 4
     map_annotate = True
+    # what fixes the cut-in car's lateral motion (lateral_track)
+    lateral_keys = ("lat_vel_mps", "lead_len", "lat_steps", "freq_hz", "width_m", "cut_y0_m",
+                    "ramp_step_mps")
 
     # ---- cases ------------------------------------------------------------------------
     def grid_frame(self, grid: str) -> pd.DataFrame:
@@ -404,16 +415,33 @@ class CutIn(Scenario):
                     jnp.where(k + 1 == c.lead_len, jnp.zeros_like(plan_x), plan_x),
                 )
             plan = (plan_x, c.ego_v_mps)
-        lat_next = jnp.where(
-            k - c.lead_len < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps)
-        )
         world = World(
             plan_sum=plan_sum,
             cut_sum_x=jnp.where(main, w.cut_sum_x + c.cut_v_mps, w.cut_sum_x),
-            cut_sum_y=jnp.where(main, w.cut_sum_y + lat_next, w.cut_sum_y),
+            cut_sum_y=_next_sum_y(c, w.cut_sum_y, k),
             crash_type=crash_type,
         )
         return world, plan
+
+    def lateral_track(self, c: CutInCases, static: int) -> LateralTrack:
+        # the cut-in car's lateral motion is open loop: the two phases of the engine's
+        # scan, on the lateral sums alone (the same expressions as observe and advance)
+        n_lead = static + 1
+        _, _, _, lead = self.start(c, static)
+        zero = jnp.zeros((), c.ego_v_mps.dtype)
+
+        def at(sum_y, k, lead_k):
+            w = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=sum_y,
+                      crash_type=jnp.array(0, jnp.int32))
+            _, y, vy = cut_in_state(c, lead_k, w, k)
+            return _next_sum_y(c, sum_y, k), (y, vy)
+
+        sum_y, (y1, vy1) = jax.lax.scan(lambda s, xs: at(s, *xs), zero,
+                                        (jnp.arange(n_lead), lead))
+        _, (y2, vy2) = jax.lax.scan(lambda s, k: at(s, k, None), sum_y,
+                                    jnp.arange(n_lead, self.n_steps(static)))
+        y, vy = jnp.concatenate([y1, y2]), jnp.concatenate([vy1, vy2])
+        return LateralTrack(y_m=y, vy_mps=vy, width_m=jnp.broadcast_to(c.width_m, y.shape))
 
     def fold_surrogates(self, carry, scene, chk, keep):
         return (jnp.where(keep, py_max(chk.cfs, carry.cfs), carry.cfs),
