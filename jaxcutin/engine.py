@@ -207,21 +207,9 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None):
     return new, row
 
 
-def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None):
-    """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
-
-    A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
-    ``pre_at`` the pre-pass runs here, on this case's own lateral track.
-    """
+def initial_carry(scn, model: SafetyModel, static, params, c):
+    """``(carry, n_lead, lead_xs)``: one case's state at index 0 and its lead-in phase."""
     op = ops.current()
-    if model.prepass is not None and pre_at is None:
-        pre = model.prepass(params, scn.lateral_track(c, static))
-
-        def pre_at(k):
-            return jax.tree.map(lambda a: a[k], pre)
-
-    def pre_of(k):
-        return None if pre_at is None else pre_at(k)
     dtype = c.ego_v_mps.dtype
     zero = jnp.zeros((), dtype)
     ego_x0, world, n_lead, lead_xs = scn.start(c, static)
@@ -234,6 +222,25 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
         first_unsafe_s=jnp.array(jnp.nan, dtype), steps=jnp.array(0, jnp.int32), world=world,
         decel_sq=zero if op.smooth else None,
     )
+    return init, n_lead, lead_xs
+
+
+def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None):
+    """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
+
+    A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
+    ``pre_at`` the pre-pass runs here, on this case's own lateral track.
+    """
+    if model.prepass is not None and pre_at is None:
+        pre = model.prepass(params, scn.lateral_track(c, static))
+
+        def pre_at(k):
+            return jax.tree.map(lambda a: a[k], pre)
+
+    def pre_of(k):
+        return None if pre_at is None else pre_at(k)
+
+    init, n_lead, lead_xs = initial_carry(scn, model, static, params, c)
 
     def lead_body(carry, xs):
         k, lead = xs

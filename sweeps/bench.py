@@ -1,103 +1,224 @@
-"""Benchmark: compile time and steady-state run time of each model on the reference grids.
+"""Benchmark: every model's speed on the reference grids, its limit, and whole commands.
 
-    python sweeps/bench.py                 # both grids, all five models, float64, 7 runs
+    python sweeps/bench.py                  # the full table (about 4 minutes on 2 cores)
+    python sweeps/bench.py --update-readme  # the same, written into README.md's Performance
+    python sweeps/bench.py --quick          # steady state only: no limits, no commands
     python sweeps/bench.py --dtype float32 --runs 5
-    python sweeps/bench.py --cli           # also the whole CLI command, cold and warm cache
-    python sweeps/bench.py --agreement     # float32 against float64, case by case
+    python sweeps/bench.py --agreement      # float32 against float64, case by case
     python sweeps/bench.py --scenario cut_out       # or car_following: its grid, its models
     python sweeps/bench.py --models DBN --dbn-params p.json   # e.g. {"slices": 15, ...}
-    python sweeps/bench.py --reproduce 3   # the whole `jaxcutin reproduce`, cold and warm
 
-Steady state is the median of ``--runs`` executions of the compiled scan (compile
-excluded). Case-steps count the scan's steps: every case runs the batch's full
-horizon (366 steps for the grids) whether or not its reference loop stopped early.
-This is a benchmark, not a test: the machine is shared and noisy, so compare ratios
-within one run.
+One run measures, side by side:
+
+* steady state: the median of ``--runs`` executions of each model's compiled scan
+  over both grids (compile apart, with the persistent compilation cache off), ns per
+  case-step (the scan's 366 steps per case) and the ratio to CC_human_driver's;
+* the DBN without shared tracks: every case filters its own lateral track, as
+  continuous Monte Carlo cases do (the grids' 29,970 cases share 18 tracks);
+* the limit: XLA's cost analysis of one step of each model (floating-point
+  operations and bytes accessed per case-step, the fused kernels per step) against
+  this machine's measured peaks (a float64 matmul, and a stream triad with arrays in
+  L2 cache and in main memory): how far each step is from compute and memory bounds;
+* whole commands, cold (an empty compilation cache) and warm: the five-model sweep
+  and ``jaxcutin reproduce``, with their peak memory.
+
+A benchmark, not a test: this machine is shared and noisy, so compare within one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
+from pathlib import Path
 
-import numpy as np
-import pandas as pd
+os.environ.setdefault("JAXCUTIN_NO_CACHE", "1")  # in-process compile times: no cache
 
-import jaxcutin
-from jaxcutin import api, engine
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+import jaxcutin  # noqa: E402
+from jaxcutin import api, engine  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 
 
-def bench_models(models, dtype: str, runs: int, speed_range: str,
-                 scen: str = "cut_in", params: dict | None = None) -> pd.DataFrame:
+def _median_time(fn, runs: int) -> tuple[float, float]:
+    fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), float(min(times))
+
+
+def _grid(scen: str, speed_range: str, name: str, params, dtype):
     scn = jaxcutin.scenarios.get(scen)
     frame = scn.case_frame(speed_range)
-    n = len(frame)
+    m = jaxcutin.models.get(name)
+    p = m.params_cls() if params is None else params
+    cases, _ = scn.make_cases(frame, m, p, api.check_dtype(dtype))
+    return scn, m, p, api._with_protocol(cases, "jrc")
+
+
+def bench_models(models, dtype: str, runs: int, speed_range: str = "all",
+                 scen: str = "cut_in", params: dict | None = None,
+                 unshared: bool = True) -> pd.DataFrame:
+    """Steady state of each model's compiled scan; with ``unshared``, the pre-pass
+    models once more with one pre-pass per case."""
     rows = []
     for name in models:
-        engine._COMPILED.clear()
-        t0 = time.perf_counter()
-        execute, _ = api.prepare(scen, name, frame, (params or {}).get(name), dtype)
-        compile_s = time.perf_counter() - t0
-        # scan steps: every case runs the batch's full horizon
         m = jaxcutin.models.get(name)
-        cases, _ = scn.make_cases(frame, m, m.params_cls(), api.check_dtype(dtype))
-        steps = scn.n_steps(scn.static(cases))
-        execute()["crash"].block_until_ready()  # warm-up
-        times = []
-        for _ in range(runs):
-            t = time.perf_counter()
-            execute()["crash"].block_until_ready()
-            times.append(time.perf_counter() - t)
-        med = float(np.median(times))
-        rows.append({"model": name, "cases": n, "steps": steps, "compile_s": compile_s,
-                     "run_s_median": med, "run_s_min": min(times),
-                     "cases_per_s": n / med, "case_steps_per_s": n * steps / med,
-                     "ns_per_case_step": 1e9 * med / (n * steps)})
+        variants = [True] + ([False] if unshared and m.prepass is not None else [])
+        for share in variants:
+            scn, m, p, cases = _grid(scen, speed_range, name, (params or {}).get(name), dtype)
+            engine._COMPILED.clear()
+            t0 = time.perf_counter()
+            execute = engine.prepare(scn, m, cases, p, share=share)
+            compile_s = time.perf_counter() - t0
+            steps = scn.n_steps(scn.static(cases))
+            med, low = _median_time(lambda ex=execute: ex()["crash"].block_until_ready(), runs)
+            n = cases.n
+            rows.append({"model": name if share else f"{name}, no shared tracks",
+                         "cases": n, "steps": steps, "compile_s": compile_s,
+                         "run_s": med, "run_s_min": low, "cases_per_s": n / med,
+                         "ns_per_case_step": 1e9 * med / (n * steps)})
     df = pd.DataFrame(rows)
-    steps = int(df["steps"].iloc[0])
-    total = {"model": "ALL", "cases": int(df["cases"].sum()), "steps": steps,
-             "compile_s": df["compile_s"].sum(), "run_s_median": df["run_s_median"].sum(),
-             "run_s_min": df["run_s_min"].sum()}
-    total["cases_per_s"] = total["cases"] / total["run_s_median"]
-    total["case_steps_per_s"] = total["cases"] * steps / total["run_s_median"]
-    total["ns_per_case_step"] = 1e9 / total["case_steps_per_s"]
-    return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
+    ref = df.loc[df["model"] == "CC_human_driver", "ns_per_case_step"]
+    df["x_cc"] = df["ns_per_case_step"] / ref.iloc[0] if len(ref) else np.nan
+    return df
 
 
-def _timed(args: list[str], env: dict) -> float:
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "jaxcutin", *args], check=True, capture_output=True,
-                   env=env)
-    return time.perf_counter() - t
+# ---- the limit -------------------------------------------------------------------------
+
+def machine_peaks(runs: int = 5) -> dict:
+    """This machine's float64 matmul rate and stream-triad bandwidth, under the same XLA
+    flags as the simulations (jaxcutin's no-FMA ISA flag included)."""
+    n = 1024
+    a = jnp.asarray(np.random.default_rng(0).random((n, n)))
+    mm = jax.jit(lambda x, y: x @ y).lower(a, a).compile()
+    mm_s, _ = _median_time(lambda: mm(a, a).block_until_ready(), runs)
+    out = {"matmul_gflops": 2 * n ** 3 / mm_s / 1e9}
+    for where, size in (("l2", 32_768), ("dram", 16_777_216)):  # 3 x 256 KB; 3 x 128 MB
+        reps = max(1, 50_000_000 // size)
+        # one call, many passes (no dispatch per pass): read x and y, write x
+        triad = jax.jit(lambda x, y, reps=reps: jax.lax.fori_loop(
+            0, reps, lambda i, z: z * 0.5 + y, x))
+        x, y = jnp.ones(size), jnp.full(size, 2.0)
+        f = triad.lower(x, y).compile()
+        t, _ = _median_time(lambda f=f, x=x, y=y: f(x, y).block_until_ready(), runs)
+        out[f"stream_{where}_gbs"] = 3 * 8 * size * reps / t / 1e9
+    return out
 
 
-def bench_command(args: list[str], repeats: int) -> pd.DataFrame:
-    """Wall time of a whole ``jaxcutin`` command, cold (an empty compilation cache) then
-    warm (the same command again with the cache the cold run filled), ``repeats`` times;
-    peak memory (the largest child's). ``args`` may hold ``{out}`` for a fresh folder."""
+def _fusions(hlo: str) -> int:
+    """Kernels XLA runs for one step: fusions and unfused ops of the entry computation."""
+    entry = hlo[hlo.index("ENTRY"):]
+    body = entry[:entry.index("\n}")]
+    skip = ("parameter(", "constant(", "tuple(", "get-tuple-element(", "bitcast(")
+    return sum(1 for line in body.splitlines()[1:] if "=" in line
+               and not any(s in line for s in skip))
+
+
+def step_cost(scen: str, name: str, params=None, dtype="float64", n: int = 4096) -> dict:
+    """XLA's cost analysis of one main-phase step of ``n`` grid cases, per case-step."""
+    scn, m, p, cases = _grid(scen, "all", name, params, dtype)
+    take = partial(jax.tree.map, lambda x: np.asarray(x)[:n])
+    c, pc = take(cases), take(engine.broadcast_params(p, cases.n, np.dtype(dtype)))
+    static = scn.static(cases)
+    _, n_lead, _ = engine.initial_carry(scn, m, static, *jax.tree.map(lambda x: x[0], (pc, c)))
+    carry = jax.vmap(lambda p_, c_: engine.initial_carry(scn, m, static, p_, c_)[0])(pc, c)
+    pre = None
+    if m.prepass is not None:
+        pre = jax.vmap(lambda p_, c_: m.prepass(p_, scn.lateral_track(c_, static)))(pc, c)
+        pre = jax.tree.map(lambda a: a[:, n_lead], pre)
+    k = jnp.int32(n_lead)
+
+    def one(p_, c_, carry_, pre_):
+        return engine.step(scn, m, p_, c_, carry_, k, None, pre_)[0]
+
+    compiled = jax.jit(jax.vmap(one)).lower(pc, c, carry, pre).compile()
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, list) else ca
+    return {"flops": ca.get("flops", 0.0) / n, "bytes": ca.get("bytes accessed", 0.0) / n,
+            "kernels": _fusions(compiled.as_text())}
+
+
+def filter_cost(n: int = 4096) -> dict:
+    """XLA's cost analysis of one slice of the DBN's window filter, per track."""
+    from jaxcutin.lateral_evidence import le_network as le
+    from jaxcutin.models import dbn
+
+    p = dbn.DBNParams()
+    c, sup = dbn.network(p)
+    factors = le.sigmoid_factors(p, dbn.GRID)
+    w = jax.vmap(lambda _: le.window_start(sup, jnp.float64))(jnp.arange(n))
+    ed = jnp.asarray(np.random.default_rng(0).integers(0, 30, n), jnp.int32)
+    ev = jnp.asarray(np.random.default_rng(1).integers(0, 23, n), jnp.int32)
+    one = jax.vmap(lambda w_, a, b: le.window_update(sup, c, w_, True, a, b, factors))
+    compiled = jax.jit(one).lower(w, ed, ev).compile()
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, list) else ca
+    return {"flops": ca.get("flops", 0.0) / n, "bytes": ca.get("bytes accessed", 0.0) / n,
+            "kernels": _fusions(compiled.as_text())}
+
+
+def limits(df: pd.DataFrame, scen: str, dtype: str, params: dict | None) -> pd.DataFrame:
     rows = []
+    for _, r in df.iterrows():
+        name = r["model"].split(",")[0]
+        cost = step_cost(scen, name, (params or {}).get(name), dtype)
+        if r["model"] != name:  # the DBN without shared tracks: its step plus a filter slice
+            f = filter_cost()
+            cost = {k: cost[k] + f[k] for k in cost}
+        s = r["ns_per_case_step"] * 1e-9
+        rows.append({"model": r["model"], "flops": cost["flops"], "bytes": cost["bytes"],
+                     "kernels": cost["kernels"], "gflops": cost["flops"] / s / 1e9,
+                     "gbs": cost["bytes"] / s / 1e9})
+    return pd.DataFrame(rows)
+
+
+# ---- whole commands ---------------------------------------------------------------------
+
+_WRAPPER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
+            "subprocess.run(sys.argv[1:], check=True, capture_output=True); "
+            "print(time.perf_counter() - t, "
+            "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+
+
+def _run_command(args: list[str], env: dict) -> tuple[float, float]:
+    """``(seconds, peak resident MB)`` of one run of ``jaxcutin ARGS`` in a fresh process."""
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, sys.executable, "-m", "jaxcutin",
+                          *args], check=True, capture_output=True, text=True, env=env)
+    seconds, kb = out.stdout.split()[-2:]
+    return float(seconds), float(kb) / 1024
+
+
+def bench_command(args: list[str], repeats: int) -> dict:
+    """Wall time of a whole ``jaxcutin`` command, cold (an empty compilation cache) then
+    warm (again, with the cache the cold run filled), median of ``repeats``, and the
+    largest peak memory. ``args`` may hold ``{out}`` for a fresh folder."""
+    cold, warm, rss = [], [], 0.0
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
             env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
             env.pop("JAXCUTIN_NO_CACHE", None)
-            row = {}
-            for run in ("cold", "warm"):
-                row[f"{run}_s"] = _timed([a.format(out=f"{tmp}/{run}") for a in args], env)
-            row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-            rows.append(row)
-    return pd.DataFrame(rows)
-
-
-def _command_line(name: str, r: pd.DataFrame) -> str:
-    return (f"{name} x{len(r)}: cold (empty compilation cache) median {r['cold_s'].median():.1f}"
-            f" s, warm median {r['warm_s'].median():.1f} s (min {r['warm_s'].min():.1f}), "
-            f"peak RSS {r['peak_rss_mb'].max():.0f} MB")
+            for runs, tag in ((cold, "cold"), (warm, "warm")):
+                t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env)
+                runs.append(t)
+                rss = max(rss, mb)
+    return {"cold_s": float(np.median(cold)), "warm_s": float(np.median(warm)),
+            "warm_s_min": min(warm), "peak_mb": rss}
 
 
 def agreement(models) -> pd.DataFrame:
@@ -113,10 +234,84 @@ def agreement(models) -> pd.DataFrame:
             "crash_type_differs": int((x["crash_type"].to_numpy()
                                        != y["crash_type"].to_numpy()).sum()),
             "min_ttc_max_abs_diff": float(np.nanmax(ttc)),
-            "min_ttc_over_1e-3": int((ttc > 1e-3).sum()),
             "crash_pct_f64": 100 * x["crash"].mean(), "crash_pct_f32": 100 * y["crash"].mean(),
         })
     return pd.DataFrame(rows)
+
+
+# ---- the report -------------------------------------------------------------------------
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 30
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gb": mem,
+            "python": platform.python_version(), "jax": jax.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "load": os.getloadavg()[0],
+            "date": datetime.date.today().isoformat()}
+
+
+def _fmt(v, digits=2):
+    return f"{v:,.{digits}f}"
+
+
+def markdown(mach: dict, peaks: dict | None, df: pd.DataFrame, lim: pd.DataFrame | None,
+             cmds: dict, runs: int, dtype: str, load_end: float) -> str:
+    lines = [
+        f"Measured on {mach['date']} with `python sweeps/bench.py --update-readme` "
+        f"(one run, every figure side by side): {mach['cpu']}, {mach['cores']} cores, "
+        f"{mach['memory_gb']:.0f} GB, Python {mach['python']}, JAX {mach['jax']}, "
+        f"`XLA_FLAGS={mach['xla_flags']}`; load average {mach['load']:.2f} at the start, "
+        f"{load_end:.2f} at the end (the machine is shared). Steady state is the median of "
+        f"{runs} runs of the compiled scan over both grids ({int(df['cases'].iloc[0]):,} "
+        f"cases, {int(df['steps'].iloc[0])} steps each), {dtype}, compile apart (persistent "
+        "cache off).",
+        "",
+    ]
+    head = "| model | steady | ns per case-step | x CC_human_driver | compile |"
+    sep = "| --- | --- | --- | --- | --- |"
+    if lim is not None:
+        head += " flops / case-step | bytes / case-step | kernels / step | GFLOP/s | GB/s |"
+        sep += " --- | --- | --- | --- | --- |"
+    lines += [head, sep]
+    for i, r in df.iterrows():
+        row = (f"| {r['model']} | {r['run_s']:.3f} s | {r['ns_per_case_step']:.1f} | "
+               f"{r['x_cc']:.2f} | {r['compile_s']:.1f} s |")
+        if lim is not None:
+            x = lim.iloc[i]
+            row += (f" {x['flops']:,.0f} | {x['bytes']:,.0f} | {x['kernels']} | "
+                    f"{x['gflops']:.2f} | {x['gbs']:.1f} |")
+        lines.append(row)
+    main = df[~df["model"].str.contains(",")]
+    lines += ["", f"All models: {main['run_s'].sum():.2f} s steady; the four baselines "
+              f"{main[main['model'] != 'DBN']['run_s'].sum():.2f} s."]
+    if peaks:
+        lines += ["", f"This machine's peaks, same flags: float64 matmul "
+                  f"{peaks['matmul_gflops']:.1f} GFLOP/s; stream triad "
+                  f"{peaks['stream_l2_gbs']:.0f} GB/s with the arrays in L2 cache, "
+                  f"{peaks['stream_dram_gbs']:.1f} GB/s from main memory."]
+    if cmds:
+        lines += ["", "| command | cold (empty cache) | warm | peak memory |",
+                  "| --- | --- | --- | --- |"]
+        for name, r in cmds.items():
+            lines.append(f"| `{name}` | {r['cold_s']:.1f} s | {r['warm_s']:.1f} s "
+                         f"(min {r['warm_s_min']:.1f} s) | {r['peak_mb']:,.0f} MB |")
+    return "\n".join(lines) + "\n"
+
+
+def update_readme(text: str, path: Path = ROOT / "README.md") -> None:
+    readme = path.read_text()
+    if BEGIN not in readme or END not in readme:
+        sys.exit(f"{path} has no {BEGIN} ... {END} block to replace")
+    head, rest = readme.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{BEGIN}\n{text}{END}{tail}")
 
 
 def main() -> None:
@@ -126,36 +321,44 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--range", dest="speed_range", default="all")
-    ap.add_argument("--cli", action="store_true", help="also time the whole CLI command")
-    ap.add_argument("--cli-repeats", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="steady state only")
+    ap.add_argument("--cli-repeats", type=int, default=2)
+    ap.add_argument("--update-readme", action="store_true",
+                    help="write the table into README.md (between its bench markers)")
     ap.add_argument("--agreement", action="store_true", help="float32 against float64")
     ap.add_argument("--dbn-params", help="JSON file of DBN parameters (e.g. slices 15)")
-    ap.add_argument("--reproduce", type=int, default=0, metavar="N",
-                    help="only time `jaxcutin reproduce` end to end, N times")
     a = ap.parse_args()
-    if a.reproduce:
-        r = bench_command(["reproduce", "--out", "{out}"], a.reproduce)
-        print(_command_line("`jaxcutin reproduce`", r))
-        return
     if a.runs < 1:
         ap.error("--runs must be >= 1")
     models = api.scenario_models(a.scenario, a.models)
-    a.models = ",".join(models)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"python {platform.python_version()}, jax {__import__('jax').__version__}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
-    pd.set_option("display.width", 160)
+    mach = machine()
+    print(f"{mach['date']}: {mach['cpu']}, {mach['cores']} cores, load {mach['load']:.2f}, "
+          f"jax {mach['jax']}, XLA_FLAGS={mach['xla_flags']!r}", flush=True)
+    pd.set_option("display.width", 200)
     params = ({"DBN": jaxcutin.models.params.load(jaxcutin.models.get("DBN"), a.dbn_params,
                                                   "--dbn-params")} if a.dbn_params else {})
     df = bench_models(models, a.dtype, a.runs, a.speed_range, a.scenario, params)
-    what = f"range {a.speed_range}" if a.scenario == "cut_in" else "its grid"
-    print(f"\n{a.scenario}, per model, {what}, {a.dtype}, median of {a.runs} runs:")
-    print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}" if v < 1e4 else f"{v:,.0f}"))
-    if a.cli:
-        r = bench_command(["sweep", "--scenario", a.scenario, "--models", a.models, "--out",
-                           "{out}"], a.cli_repeats)
-        print("\n" + _command_line(f"`jaxcutin sweep --scenario {a.scenario} --models "
-                                   f"{a.models}`", r))
+    print(df.to_string(index=False, float_format=lambda v: f"{v:,.3f}"), flush=True)
+    peaks = lim = None
+    cmds = {}
+    if not a.quick:
+        peaks = machine_peaks()
+        print(peaks, flush=True)
+        lim = limits(df, a.scenario, a.dtype, params)
+        print(lim.to_string(index=False, float_format=lambda v: f"{v:,.2f}"), flush=True)
+        sweep = ["sweep", "--scenario", a.scenario, "--models", ",".join(models), "--out",
+                 "{out}"]
+        cmds[f"jaxcutin {' '.join(sweep[:-2])} --out DIR"] = bench_command(sweep, a.cli_repeats)
+        if a.scenario == "cut_in":
+            cmds["jaxcutin reproduce --out DIR"] = bench_command(["reproduce", "--out", "{out}"],
+                                                                 a.cli_repeats)
+        for k, v in cmds.items():
+            print(k, v, flush=True)
+    text = markdown(mach, peaks, df, lim, cmds, a.runs, a.dtype, os.getloadavg()[0])
+    print("\n" + text)
+    if a.update_readme:
+        update_readme(text)
+        print("README.md updated")
     if a.agreement and a.scenario == "cut_in":
         print("\nfloat32 against float64, both grids:")
         print(agreement(models).to_string(index=False))
