@@ -50,42 +50,73 @@ def _save(fig, path: Path) -> Path:
 
 # ---- minTTC maps with crash crosses -------------------------------------------------------
 
+ENDED_COLOUR = "#9e9e9e"  # cases a model ended early (protocol jrc), in every map
+
+
 def ttc_map_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
-    """Per model: ``(minTTC matrix lat_vel x long_dist with NaN at crashes, crash cases)``."""
+    """Per model: ``(minTTC matrix lat_vel x long_dist, crash cases, ended-early cases)``.
+
+    The matrix is NaN at the crashes and at the cases without a crash that the model
+    ended early (``ended_early``: their minTTC reads the ego's never-driven plan), which
+    the map shows as their own categories."""
     out = {}
     for model in models_of(results):
         g = pair(results, ego, cut, model)
-        ttc = g.assign(ttc=g["min_ttc"].where(~g["crash"])).pivot_table(
+        ended = g["ended_early"] & ~g["crash"]
+        ttc = g.assign(ttc=g["min_ttc"].where(~g["crash"] & ~ended)).pivot_table(
             index="lat_vel", columns="long_dist", values="ttc", dropna=False)
-        out[model] = (ttc, g.loc[g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True))
+        keys = ["long_dist", "lat_vel"]
+        out[model] = (ttc, g.loc[g["crash"], keys].reset_index(drop=True),
+                      g.loc[ended, keys].reset_index(drop=True))
     return out
 
 
 def ttc_maps(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
     plt = _plt()
+    from matplotlib.colors import ListedColormap
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     data = ttc_map_data(results, ego, cut)
-    nrow = -(-len(data) // 3)
-    fig, axes = plt.subplots(nrow, 3, figsize=(15, 4.1 * nrow), squeeze=False,
+    ncol = 3
+    nrow = -(-(len(data) + 1) // ncol)  # one panel more: the legend
+    fig, axes = plt.subplots(nrow, ncol, figsize=(15, 4.2 * nrow), squeeze=False,
                              constrained_layout=True)
     image = None
-    for ax, (model, (ttc, crashes)) in zip(axes.flat, data.items(), strict=False):
+    grey = ListedColormap([ENDED_COLOUR])
+    for ax, (model, (ttc, crashes, ended)) in zip(axes.flat, data.items(), strict=False):
         x, y = ttc.columns.to_numpy(), ttc.index.to_numpy()
         image = ax.pcolormesh(x, y, ttc.to_numpy(), cmap="RdYlGn", vmin=0, vmax=4,
                               shading="nearest")
-        ax.scatter(crashes["long_dist"], crashes["lat_vel"], marker="x", s=14, c="black",
-                   linewidths=0.9)
-        ax.set_title(f"{model}: {len(crashes)} crashes", fontsize=11)
+        if len(ended):
+            mask = ended.assign(v=1.0).pivot_table(index="lat_vel", columns="long_dist",
+                                                   values="v").reindex(index=y, columns=x)
+            ax.pcolormesh(x, y, mask.to_numpy(), cmap=grey, vmin=0, vmax=1,
+                          shading="nearest")
+        ax.scatter(crashes["long_dist"], crashes["lat_vel"], marker="x", s=40, c="black",
+                   linewidths=1.5)
+        ax.set_title(f"{model}: {len(crashes)} crashes, {len(ended)} ended early",
+                     fontsize=11)
         ax.set_xlabel("initial distance (m)")
         ax.set_ylabel("lateral speed (m/s)")
-    for ax in list(axes.flat)[len(data):]:
-        ax.set_visible(False)
-    fig.colorbar(image, ax=axes, shrink=0.7, label="minTTC (s); x: crash")
-    fig.suptitle(f"minTTC and crashes (x) at ego {ego:g} km/h, cut-in {cut:g} km/h "
+    spare = list(axes.flat)[len(data):]
+    for ax in spare:
+        ax.set_axis_off()
+    handles = [Line2D([], [], marker="x", ls="", color="black", markersize=8, mew=1.5,
+                      label="crash"),
+               Patch(color=ENDED_COLOUR, label="no crash, case ended early (jrc): its minTTC\n"
+                     "reads the ego's never-driven plan, mostly 0 s")]
+    spare[0].legend(handles=handles, loc="center", fontsize=11, frameon=False,
+                    title="other cells: minTTC (colour bar)")
+    bar = fig.colorbar(image, ax=axes, shrink=0.7, extend="max", ticks=range(5),
+                       label="minTTC (s), capped at 4 s")
+    bar.ax.set_yticklabels(["0", "1", "2", "3", "≥ 4"])
+    fig.suptitle(f"minTTC and crashes at ego {ego:g} km/h, cut-in {cut:g} km/h "
                  "(protocol jrc)", fontsize=13)
     return _save(fig, path)
 
 
-# ---- all models' crashes in one plot ------------------------------------------------------
+# ---- all models' crashes ---------------------------------------------------------------
 
 def crash_points_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
     """Per model: its crash cases ``(long_dist, lat_vel)``."""
@@ -95,22 +126,31 @@ def crash_points_data(results: pd.DataFrame, ego: float, cut: float) -> dict:
 
 
 def crash_points(results: pd.DataFrame, path: Path, ego: float, cut: float) -> Path:
+    """One row per model (shared axes: the same cell is at the same place in every row)
+    and, at the top, how many models crash in each cell."""
     plt = _plt()
     data = crash_points_data(results, ego, cut)
-    fig, ax = plt.subplots(figsize=(13, 6.5), constrained_layout=True)
-    step_x = np.diff(np.unique(results["long_dist"]))[0]
-    for k, (model, pts) in enumerate(data.items()):
-        dx = (k - (len(data) - 1) / 2) * step_x / (len(data) + 1)  # side by side in a cell
-        colour, marker = style(model)
-        ax.scatter(pts["long_dist"] + dx, pts["lat_vel"], marker=marker, s=16,
-                   c=colour, label=f"{model} ({len(pts)} crashes)",
-                   linewidths=0.8 if marker == "x" else 0)
-    ax.set_xlabel("initial distance (m)")
-    ax.set_ylabel("lateral speed (m/s)")
-    ax.set_title(f"Crashes of every model at ego {ego:g} km/h, cut-in {cut:g} km/h "
+    g = pair(results, ego, cut)
+    cells = g.groupby(["lat_vel", "long_dist"])["crash"].sum().unstack()
+    n = len(data)
+    fig, axes = plt.subplots(n + 1, 1, figsize=(13, 1.55 * (n + 1) + 1.2), sharex=True,
+                             sharey=True, constrained_layout=True)
+    cmap = plt.get_cmap("magma_r", n + 1)
+    image = axes[0].pcolormesh(cells.columns, cells.index, cells.to_numpy(), cmap=cmap,
+                               vmin=-0.5, vmax=n + 0.5, shading="nearest")
+    fig.colorbar(image, ax=axes[0], ticks=range(n + 1), label="models crashing", pad=0.01)
+    axes[0].set_title("how many models crash in each case", fontsize=10, loc="left")
+    for ax, (model, pts) in zip(axes[1:], data.items(), strict=True):
+        colour, _ = style(model)
+        ax.scatter(pts["long_dist"], pts["lat_vel"], marker="s", s=14, c=colour,
+                   linewidths=0)
+        ax.set_title(f"{model}: {len(pts)} crashes", fontsize=10, loc="left", color=colour)
+        ax.grid(alpha=0.3)
+    for ax in axes:
+        ax.set_ylabel("lat. speed\n(m/s)")
+    axes[-1].set_xlabel("initial distance (m)")
+    fig.suptitle(f"Crashes of every model at ego {ego:g} km/h, cut-in {cut:g} km/h "
                  "(protocol jrc)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=9)
-    ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
@@ -134,7 +174,7 @@ def dbn_vs_cc(results: dict, path: Path, ego: float, cut: float) -> tuple[Path, 
     plt = _plt()
     from matplotlib.colors import ListedColormap
 
-    cmap = ListedColormap(["#f2f2f2", "#7f7f7f", "#2ca02c", "#d62728"])
+    cmap = ListedColormap(["#d9e6f2", "#5a5a5a", "#2ca02c", "#d62728"])
     fig, axes = plt.subplots(1, len(results), figsize=(16, 5), sharey=True,
                              constrained_layout=True)
     counts_jrc = None
@@ -145,7 +185,8 @@ def dbn_vs_cc(results: dict, path: Path, ego: float, cut: float) -> tuple[Path, 
         counts_jrc = counts_jrc or counts
         ax.pcolormesh(m.columns, m.index, m.to_numpy(), cmap=cmap, vmin=-0.5, vmax=3.5,
                       shading="nearest")
-        handles = [plt.Rectangle((0, 0), 1, 1, color=cmap(i)) for i in range(4)]
+        handles = [plt.Rectangle((0, 0), 1, 1, facecolor=cmap(i), edgecolor="black", lw=0.6)
+                   for i in range(4)]
         ax.legend(handles, [f"{c} ({counts[c]})" for c in CATEGORIES], loc="upper right",
                   fontsize=9, framealpha=0.9)
         ax.set_xlabel("initial distance (m)")
@@ -158,50 +199,94 @@ def dbn_vs_cc(results: dict, path: Path, ego: float, cut: float) -> tuple[Path, 
 
 # ---- profiles -----------------------------------------------------------------------------
 
+def _events(g: pd.DataFrame) -> dict:
+    """A run's events from its active steps: crash, first unsafe step, early end."""
+    crash = g.loc[g["crash_after"], "time_s"]
+    unsafe = g.loc[~g["safe"], "time_s"]
+    last = g.iloc[-1]
+    return {"crash_s": crash.iloc[0] if len(crash) else None,
+            "unsafe_s": unsafe.iloc[0] if len(unsafe) else None,
+            "end_s": last["time_s"], "end_v": last["ego_v_mps"] * 3.6}
+
+
 def speed_profiles(steps: pd.DataFrame, case: dict, path: Path) -> Path:
-    """Ego speed of CC_human_driver and the DBN: ``jrc`` solid (where the case ends, the
-    line ends), ``full`` dashed."""
+    """Ego speed of CC_human_driver and the DBN, one panel per protocol, with each
+    run's first unsafe step (dotted), crash (x) and early end (filled circle)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, 4.8), constrained_layout=True)
-    for protocol, ls in (("full", "--"), ("jrc", "-")):
+    protocols = [p for p in ("jrc", "full") if (steps["protocol"] == p).any()]
+    fig, axes = plt.subplots(1, len(protocols), figsize=(14, 4.8), sharey=True,
+                             constrained_layout=True, squeeze=False)
+    t_max = 2.0
+    for ax, protocol in zip(axes[0], protocols, strict=True):
         for model in ("CC_human_driver", "DBN"):
-            g = steps[(steps["model"] == model) & (steps["protocol"] == protocol)
-                      & steps["active"]]
-            crash = "crash" if g["crash_after"].any() else "no crash"
-            ax.plot(g["time_s"], g["ego_v_mps"] * 3.6, color=style(model)[0], ls=ls,
-                    lw=2 if protocol == "jrc" else 1.2,
-                    label=f"{model}, {protocol}: {crash}, {g['time_s'].iloc[-1]:.1f} s run")
-            unsafe = g[~g["safe"]]
-            if not unsafe.empty and protocol == "full":
-                ax.axvline(unsafe["time_s"].iloc[0], color=style(model)[0], ls=":", lw=1)
-    ax.axhline(case["cut_in_kmh"], color="tab:orange", ls="-.", lw=1, label="cut-in speed")
-    ax.set_xlim(0, 10)
-    ax.set_xlabel("time (s); dotted: first unsafe step (full)")
-    ax.set_ylabel("ego speed (km/h)")
-    ax.set_title(f"ego {case['ego_kmh']:g} km/h, cut-in {case['cut_in_kmh']:g} km/h, gap "
+            run = steps[(steps["model"] == model) & (steps["protocol"] == protocol)]
+            g = run[run["active"]]
+            colour = style(model)[0]
+            ev = _events(g)
+            ended = (~run["active"]).sum() > 1  # inactive samples before the last one
+            if ev["crash_s"] is not None:
+                what = f"crash at t = {ev['crash_s']:.1f} s"
+            elif ended:
+                what = f"no crash counted: the case ends at t = {ev['end_s']:.1f} s"
+            else:
+                what = "no crash"
+            lw = 2.6 if model == "CC_human_driver" else 1.6
+            ax.plot(g["time_s"], g["ego_v_mps"] * 3.6, color=colour, lw=lw,
+                    label=f"{model}: {what}")
+            if ev["unsafe_s"] is not None:
+                ax.axvline(ev["unsafe_s"], color=colour, ls=":", lw=1.2)
+            if ev["crash_s"] is not None:
+                v = g.loc[g["time_s"] == ev["crash_s"], "ego_v_mps"].iloc[0] * 3.6
+                ax.scatter([ev["crash_s"]], [v], marker="X", s=120, color=colour,
+                           edgecolor="white", zorder=5)
+                t_max = max(t_max, ev["crash_s"])
+            if ended:
+                ax.scatter([ev["end_s"]], [ev["end_v"]], marker="o", s=70, color=colour,
+                           edgecolor="white", zorder=5)
+                ax.annotate("case ends", (ev["end_s"], ev["end_v"]), xytext=(8, 8),
+                            textcoords="offset points", color=colour, fontsize=9)
+                t_max = max(t_max, ev["end_s"])
+            if ev["unsafe_s"] is not None:
+                t_max = max(t_max, ev["unsafe_s"])
+        ax.axhline(case["cut_in_kmh"], color="tab:orange", ls="-.", lw=1,
+                   label="cut-in car's speed")
+        ax.set_title(f"protocol {protocol}")
+        ax.set_xlabel("time (s); dotted: first unsafe step; x: crash; dot: case ends")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=9, loc="lower left")
+    for ax in axes[0]:
+        ax.set_xlim(0, min(t_max + 2.0, 20.0))
+    axes[0][0].set_ylabel("ego speed (km/h)")
+    fig.suptitle(f"ego {case['ego_kmh']:g} km/h, cut-in {case['cut_in_kmh']:g} km/h, gap "
                  f"{case['long_dist']:g} m, lateral {case['lat_vel']:g} m/s")
-    ax.legend(fontsize=9, loc="center right")
-    ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
 def profiles(steps: pd.DataFrame, path: Path, case: dict, t_max: float = 8.0) -> Path:
-    """Speed, deceleration and jerk of every model over time (first ``t_max`` seconds)."""
+    """Speed, deceleration and jerk of every model over time (first ``t_max`` seconds),
+    with the cut-in car's speed and each model's crash instant (x)."""
     plt = _plt()
-    fig, axes = plt.subplots(3, 1, figsize=(10, 9), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 9.5), sharex=True, constrained_layout=True)
     cols = [("ego_v_mps", 3.6, "speed (km/h)"), ("decel_mps2", 1.0, "deceleration (m/s²)"),
             ("jerk_mps3", 1.0, "jerk (m/s³)")]
     for model in models_of(steps):
         g = steps[(steps["model"] == model) & steps["active"] & (steps["time_s"] <= t_max)]
-        crash = " (crash)" if g["crash_after"].any() else ""
+        ev = _events(g)
+        crash = f" (crash at {ev['crash_s']:.1f} s)" if ev["crash_s"] is not None else ""
+        colour = style(model)[0]
         for ax, (col, scale, _) in zip(axes, cols, strict=True):
-            ax.plot(g["time_s"], g[col] * scale, color=style(model)[0], lw=1.2,
-                    label=model + crash)
+            ax.plot(g["time_s"], g[col] * scale, color=colour, lw=1.3, label=model + crash)
+            if ev["crash_s"] is not None:
+                y = g.loc[g["time_s"] == ev["crash_s"], col].iloc[0] * scale
+                ax.scatter([ev["crash_s"]], [y], marker="X", s=90, color=colour,
+                           edgecolor="white", zorder=5)
+    axes[0].axhline(case["cut_in_kmh"], color="tab:orange", ls="-.", lw=1.2,
+                    label="cut-in car")
     for ax, (_, _, label) in zip(axes, cols, strict=True):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=9, ncol=3)
-    axes[-1].set_xlabel("time (s)")
+    axes[0].legend(fontsize=9, ncol=2)
+    axes[-1].set_xlabel("time (s); x: crash")
     fig.suptitle(f"ego {case['ego_kmh']:g} km/h, cut-in {case['cut_in_kmh']:g} km/h, "
                  f"lateral {case['lat_vel']:g} m/s, gap {case['long_dist']:g} m")
     return _save(fig, path)
@@ -211,16 +296,23 @@ def p_le(steps: pd.DataFrame, path: Path, case: dict, t_max: float = 8.0) -> Pat
     plt = _plt()
     threshold = dbn.DBNParams().threshold
     g = steps[(steps["model"] == "DBN") & (steps["time_s"] <= t_max)]
-    fig, ax = plt.subplots(figsize=(10, 4.2), constrained_layout=True)
-    ax.plot(g["time_s"], g["p_le"], color="black", label="P(LE | evidence so far)")
+    fig, ax = plt.subplots(figsize=(10, 4.4), constrained_layout=True)
+    ax.plot(g["time_s"], g["p_le"], color="black", marker=".", ms=3,
+            label="P(LE | evidence so far)")
     ax.axhline(threshold, color="tab:orange", ls="--", label=f"threshold {threshold:g}")
     for model in ("DBN", "CC_human_driver"):
-        m = steps[(steps["model"] == model) & steps["active"] & ~steps["safe"]]
-        if not m.empty:
-            ax.axvline(m["time_s"].iloc[0], color=style(model)[0], ls=":",
-                       label=f"{model}: first unsafe step")
+        run = steps[(steps["model"] == model) & steps["active"]]
+        ev = _events(run)
+        if ev["unsafe_s"] is not None:
+            ax.axvline(ev["unsafe_s"], color=style(model)[0], ls=":",
+                       label=f"{model}: first unsafe step ({ev['unsafe_s']:.1f} s)")
+        if ev["crash_s"] is not None and ev["crash_s"] <= t_max:
+            ax.axvline(ev["crash_s"], color=style(model)[0], ls="-", lw=2, alpha=0.6,
+                       label=f"{model}: crash ({ev['crash_s']:.1f} s)")
     ax.set_yscale("log")
-    ax.set_ylim(1e-5, 1.5)
+    low = g.loc[g["p_le"] > 0, "p_le"].min()
+    ax.set_ylim(max(min(low / 3, 1e-5), 1e-300), 1.5)  # nothing clipped
+    ax.set_xlim(0, t_max)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("P(LE)")
     ax.set_title(f"The DBN's lateral evidence: ego {case['ego_kmh']:g} km/h, cut-in "
@@ -244,14 +336,18 @@ def crash_by_speed_data(results: dict) -> pd.DataFrame:
 def crash_by_speed(results: dict, path: Path) -> Path:
     plt = _plt()
     d = crash_by_speed_data(results)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True, constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharey=True, constrained_layout=True)
+    dashes = ["-", "--", "-.", ":", (0, (5, 1, 1, 1))]
     for ax, protocol in zip(axes, results, strict=True):
-        for model in models_of(d):
+        for k, model in enumerate(models_of(d)):
             g = d[(d["protocol"] == protocol) & (d["model"] == model)].sort_values("ego_kmh")
             colour, marker = style(model)
             for rng, part in g.groupby(g["ego_kmh"] >= 70):  # the two grids, not joined
+                # each model its own dash and marker size: equal curves stay visible
                 ax.plot(part["ego_kmh"], part["crash_pct"], marker=marker,
-                        color=colour, label=model if not rng else None)
+                        ms=9 - 1.2 * k, mfc="none" if k % 2 else colour, mew=1.4,
+                        ls=dashes[k % len(dashes)], lw=1.6, color=colour,
+                        label=model if not rng else None)
         ax.axvline(65, color="grey", lw=0.8, ls=":")
         ax.text(0.98, 0.02, "low grid | high grid (not joined: other cut-in speeds)",
                 transform=ax.transAxes, ha="right", fontsize=8, color="grey")
@@ -260,6 +356,7 @@ def crash_by_speed(results: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("crash % (all cases of that ego speed)")
     axes[0].legend(fontsize=9)
+    fig.suptitle("Crash % against ego speed, every model, both protocols (both grids)")
     return _save(fig, path)
 
 

@@ -107,8 +107,8 @@ def crash_percentage(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
         for model in models_of(next(iter(results.values()))):
             for rng in ("low", "high"):
                 pct = float(table.loc[model, rng])
-                theirs = (float(ref.loc[(model, rng), "crash_pct"]) if (model, rng) in ref.index
-                          else np.nan)
+                theirs = (float(ref.loc[(model, rng), "crash_pct"])
+                          if (model, rng) in ref.index and protocol == "jrc" else np.nan)
                 rows.append({"protocol": protocol, "model": model, "speed_range": rng,
                              "crash_pct": _r(pct), "paper_crash_pct": theirs,
                              "difference": _r(pct - theirs)})
@@ -134,10 +134,11 @@ def critical_scenarios(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
             dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
             for model in models_of(next(iter(results.values()))):
                 n, pct, ttc = _pair_stats(res, model, ego, cut)
-                known = (model, ego, cut) in ref.index
+                # the paper's numbers are jrc numbers: only beside the jrc rows
+                known = (model, ego, cut) in ref.index and protocol == "jrc"
                 p = ref.loc[(model, ego, cut)] if known else missing
                 gain = None if model == "DBN" else _r(dbn_ttc - ttc)
-                paper_gain = paper.TTC_IMPROVEMENT.get((model, ego))
+                paper_gain = paper.TTC_IMPROVEMENT.get((model, ego)) if known else None
                 rows.append({
                     "protocol": protocol, "speed_range": rng, "model": model, "ego_kmh": ego,
                     "cut_in_kmh": cut, "crashes": n, "crash_pct": _r(pct),
@@ -166,7 +167,7 @@ def avoidance(results: dict) -> pd.DataFrame:
                 stat[model] = (100 * (1 - m["crash"].mean()),
                                float(m.loc[~m["crash"], "min_ttc"].mean()))
             (cc_a, cc_t), (d_a, d_t) = stat["CC_human_driver"], stat["DBN"]
-            p = paper.AVOIDANCE[ego]
+            p = paper.AVOIDANCE[ego] if protocol == "jrc" else (np.nan,) * 4
             rows.append({
                 "protocol": protocol, "ego_kmh": ego,
                 "cc_avoidance_pct": _r(cc_a), "dbn_avoidance_pct": _r(d_a),
@@ -174,9 +175,9 @@ def avoidance(results: dict) -> pd.DataFrame:
                 "cc_min_ttc_s": _r(cc_t), "dbn_min_ttc_s": _r(d_t),
                 "improved_s": _r(d_t - cc_t),
                 "paper_cc_avoidance_pct": p[0], "paper_dbn_avoidance_pct": p[1],
-                "paper_improved_pct": round(p[1] - p[0], 1),
+                "paper_improved_pct": round(p[1] - p[0], 1) if protocol == "jrc" else np.nan,
                 "paper_cc_min_ttc_s": p[2], "paper_dbn_min_ttc_s": p[3],
-                "paper_improved_s": _r(p[2] - p[3]),
+                "paper_improved_s": _r(p[2] - p[3]) if protocol == "jrc" else np.nan,
             })
     return pd.DataFrame(rows)
 
@@ -192,6 +193,67 @@ def markdown(df: pd.DataFrame) -> str:
     lines += ["| " + " | ".join(cell(v) for v in row) + " |"
               for row in df.itertuples(index=False)]
     return "\n".join(lines) + "\n"
+
+
+def _pick(df: pd.DataFrame, columns: dict) -> pd.DataFrame:
+    """``df``'s columns renamed for readers (``{column: header}``, in that order)."""
+    return df[list(columns)].rename(columns=columns)
+
+
+def readable(name: str, df: pd.DataFrame, protocol: str) -> list[tuple[str, pd.DataFrame]]:
+    """A table's ``protocol`` rows as titled tables for people: readable headers, at most
+    8 columns (wide tables split), the paper's numbers only beside ``jrc``, where the
+    paper measured them."""
+    df = df[df["protocol"] == protocol]
+    jrc = protocol == "jrc"
+    if name == "crash_percentage":
+        wide = df.pivot(index="model", columns="speed_range").reindex(models_of(df))
+        out = pd.DataFrame({"model": wide.index})
+        for rng in ("low", "high"):
+            out[f"{rng} grid %"] = wide[("crash_pct", rng)].to_numpy()
+            if jrc:
+                out[f"paper, {rng} %"] = wide[("paper_crash_pct", rng)].to_numpy()
+                out[f"{rng}: difference"] = wide[("difference", rng)].to_numpy()
+        return [("Crash % by model and grid", out)]
+    if name == "critical_scenarios":
+        df = df.assign(pair=df["ego_kmh"].map("{:g}".format) + "/"
+                       + df["cut_in_kmh"].map("{:g}".format))
+        crashes = {"pair": "ego/cut-in (km/h)", "model": "model", "crashes": "crashes"}
+        ttc = {"pair": "ego/cut-in (km/h)", "model": "model", "avg_ttc_s": "average TTC (s)"}
+        if jrc:
+            crashes |= {"paper_crashes": "paper crashes", "crashes_difference": "difference",
+                        "crash_pct": "crash %", "paper_crash_pct": "paper crash %",
+                        "crash_pct_difference": "difference (points)"}
+            ttc |= {"paper_avg_ttc_s": "paper average TTC (s)",
+                    "avg_ttc_difference_s": "difference (s)",
+                    "ttc_improvement_by_dbn_s": "TTC improvement by the DBN (s)",
+                    "paper_ttc_improvement_s": "paper's improvement (s)"}
+        else:
+            crashes |= {"crash_pct": "crash %"}
+            ttc |= {"ttc_improvement_by_dbn_s": "TTC improvement by the DBN (s)"}
+        return [("Crashes in the critical scenarios", _pick(df, crashes)),
+                ("Average TTC in the critical scenarios", _pick(df, ttc))]
+    # crash_avoidance
+    ego = {"ego_kmh": "ego (km/h)"}
+    avoid = {"cc_avoidance_pct": "CC_human_driver avoids %", "dbn_avoidance_pct":
+             "DBN avoids %", "improved_pct": "improved (points)"}
+    ttc = {"cc_min_ttc_s": "CC_human_driver minTTC (s)", "dbn_min_ttc_s": "DBN minTTC (s)",
+           "improved_s": "improved (s)"}
+    if not jrc:
+        return [("Crash avoidance and average minTTC by ego speed",
+                 _pick(df, ego | avoid | ttc))]
+    avoid |= {"paper_cc_avoidance_pct": "paper CC_human_driver %",
+              "paper_dbn_avoidance_pct": "paper DBN %", "paper_improved_pct": "paper improved"}
+    ttc |= {"paper_cc_min_ttc_s": "paper CC_human_driver (s)",
+            "paper_dbn_min_ttc_s": "paper DBN (s)", "paper_improved_s": "paper improved (s)"}
+    return [("Crash avoidance by ego speed", _pick(df, ego | avoid)),
+            ("Average minTTC of the cases without a crash, by ego speed",
+             _pick(df, ego | ttc))]
+
+
+def readable_markdown(name: str, df: pd.DataFrame, protocol: str, level: str = "###") -> str:
+    return "\n".join(f"{level} {title} (protocol {protocol})\n\n{markdown(t)}"
+                      for title, t in readable(name, df, protocol))
 
 
 TABLES = {
@@ -231,7 +293,9 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
     tabs = tables(runs)
     for name, df in tabs.items():
         io.write_csv_atomic(df, out / f"{name}.csv")
-        io.replace_atomic(out / f"{name}.md", lambda f, d=df: f.write(markdown(d)), mode="w")
+        text = f"# {TABLES[name]}\n\n" + "\n".join(
+            readable_markdown(name, df, pr, "##") for pr in runs.results)
+        io.replace_atomic(out / f"{name}.md", lambda f, t=text: f.write(t), mode="w")
     for protocol, res in runs.results.items():
         io.write_csv_atomic(api.summary(res), out / f"summary_{protocol}.csv")
     progress("drawing figures")
@@ -241,15 +305,34 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
     return path
 
 
+def ended_early_ttc(results: pd.DataFrame, model: str, speed_range: str = "high") -> dict:
+    """How ``model``'s cases ended early weigh on its average minTTC (no-crash cases)."""
+    g = results[(results["model"] == model) & (results["speed_range"] == speed_range)
+                & ~results["crash"]]
+    ended = g["ended_early"]
+    return {"cases": len(g), "ended": int(ended.sum()),
+            "ended_zero": int((ended & (g["min_ttc"] == 0)).sum()),
+            "with": float(g["min_ttc"].mean()), "without": float(g.loc[~ended, "min_ttc"].mean())}
+
+
+def same_as_cc(results: pd.DataFrame) -> list[dict]:
+    """Critical pairs where the DBN's crashes and minTTCs equal CC_human_driver's, case for
+    case, with how often it reacted earlier there and whether both crash in those cases."""
+    rows = []
+    for _, ego, cut in paper.CRITICAL:
+        cc = pair(results, ego, cut, "CC_human_driver").reset_index(drop=True)
+        d = pair(results, ego, cut, "DBN").reset_index(drop=True)
+        if (cc["crash"] == d["crash"]).all() and (cc["min_ttc"] == d["min_ttc"]).all():
+            earlier = d["first_unsafe_s"].fillna(np.inf) < cc["first_unsafe_s"].fillna(np.inf)
+            rows.append({"pair": f"{ego:g}/{cut:g}", "earlier": int(earlier.sum()),
+                         "earlier_crash": int((earlier & cc["crash"]).sum())})
+    return rows
+
+
 def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
     """``report.md``: the tables and figures in the paper's order, one or two sentences each."""
     def table(name: str, protocol: str) -> str:
-        df = tabs[name]
-        df = df[df["protocol"] == protocol].drop(columns="protocol")
-        if protocol != "jrc":  # the paper's figures are jrc figures: ours alone here
-            df = df[[c for c in df.columns if not c.startswith("paper")
-                     and not c.endswith("difference") and not c.endswith("difference_s")]]
-        return markdown(df)
+        return readable_markdown(name, tabs[name], protocol)
 
     case = runs.speed_case
     p = dbn.DBNParams()
@@ -269,6 +352,12 @@ def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
     prof_crash = [m for m in models if prof.loc[prof["model"] == m, "crash_after"].any()]
     pct = tabs["crash_percentage"]
     jrc = pct[pct["protocol"] == "jrc"].set_index(["model", "speed_range"])["crash_pct"]
+    cc_end = ended_early_ttc(runs.results["jrc"], "CC_human_driver")
+    dbn_end = ended_early_ttc(runs.results["jrc"], "DBN")
+    same = same_as_cc(runs.results["full"])
+    same_text = "; ".join(f"at {r['pair']} it reacts earlier in {r['earlier']} cases, "
+                          f"{r['earlier_crash']} of which both models crash anyway"
+                          for r in same)
     text = f"""# jaxcutin: the paper's tables and figures
 
 Made by `jaxcutin reproduce`: both cut-in grids (29,970 cases) with the models
@@ -285,6 +374,20 @@ Per high-speed ego speed, over all its cut-in speeds and cases: the avoidance ra
 100 - crash %, the TTC is the mean minTTC of the cases without a crash.
 
 {table("crash_avoidance", "jrc")}
+The average minTTC includes the cases a model ended early (protocol `jrc`), as the
+paper's averages do: after its early end a case's later samples are the ego's
+original constant-speed plan, never driven, so its minTTC is mostly 0 s. On the high
+grid {cc_end["ended"]:,} of CC_human_driver's {cc_end["cases"]:,} cases without a crash ended
+early ({cc_end["ended_zero"]:,} with minTTC 0): its average minTTC is
+{cc_end["with"]:.2f} s with them and {cc_end["without"]:.2f} s without. The DBN ends more
+cases early ({dbn_end["ended"]:,} of {dbn_end["cases"]:,}; {dbn_end["with"]:.2f} s with them,
+{dbn_end["without"]:.2f} s without), which is most of why its "improvement" in minTTC
+is negative under `jrc`: it measures how many cases each model ended, not how close
+the cars came. Under `full` no case ends early and the improvement is still slightly
+negative: the crashes the DBN avoids are close calls, and their small minTTCs enter its
+average of the cases without a crash, so the two averages are not over the same cases.
+The ended cases explain much of the gap to the paper's CC_human_driver minTTC too.
+
 The paper's figures for this table cannot be reproduced: from the reference,
 CC_human_driver's avoidance rates at 70/90/110/130 km/h are the ones above, not the
 paper's 80.0/79.5/78.0/77.0; and the paper's DBN column cannot hold together with its
@@ -305,7 +408,8 @@ cases where CC_human_driver crashes and the DBN does not (`jrc`; chosen as
 `reproduce.pick_speed_case` says). Unlike the paper's figure, the DBN does not brake
 here: in {nobrake70} of those {av70} cases its `jrc` case ends before it ever reacts (at
 t = {dbn_end_s:.1f} s here: lateral danger with the TTC still above 2 s), so no crash is
-counted. Run on (`full`, dashed), {dbn_full_brake} and it {dbn_full_crash}. Over both
+counted. Run on (`full`, right panel), {dbn_full_brake} and it {dbn_full_crash}. Look
+at where each line ends (a dot: the case ends; an x: the crash). Over both
 grids, {nobrake_all} of the {av_all} crashes of CC_human_driver that the DBN avoids under
 `jrc` are cases it ends without braking; under `full` it avoids {av_full}, of which it
 ends {nobrake_full} without braking.
@@ -317,19 +421,26 @@ ends {nobrake_full} without braking.
 Every 70/10 case by initial distance and lateral speed: crashes of both models,
 crashes the DBN avoids, and crashes it adds, under each protocol (the paper claims no
 added crash; here there are {int(figs["dbn_vs_cc_counts"]["added"])} at 70/10 under `jrc`).
+Compare the green region of the two panels: under `jrc` most of what the DBN avoids
+are cases it ended before braking (section 2).
 
 ## 4. minTTC maps at 110/10 km/h
 
 ![minTTC maps]({figs["ttc_maps"].name})
 
-Each model's minTTC over initial distance and lateral speed (red 0 s to green 4 s),
-black crosses where it crashes.
+Each model's minTTC over initial distance and lateral speed (red 0 s to green 4 s or
+more), black crosses where it crashes, grey where it ended the case early without a
+crash (those cases' minTTC reads the never-driven plan; see section 1). Look at the
+grey: CC_human_driver and the DBN end most long-gap cases at higher lateral speeds,
+which the other three models run to their end.
 
 ## 5. All models' crashes at 90/10 km/h
 
 ![all crashes at 90/10]({figs["all_crashes"].name})
 
-One marker per model and crash case, side by side within each grid cell.
+Each model's crash cases in its own row on the same axes, and at the top how many
+models crash in each case: the dark cells are crashes no model avoids (short gaps at
+high lateral speed), the lighter ones separate the models.
 
 ## 6. Crash percentage by model
 
@@ -338,10 +449,14 @@ Our baselines equal the paper to every printed digit (one cell of the critical-s
 table differs: FSM's average TTC at 60/10); the DBN is the paper's model
 rebuilt from its text ({jrc[("DBN", "low")]:.2f} / {jrc[("DBN", "high")]:.2f} % against
 {paper.crash_pct("DBN", "low"):.2f} / {paper.crash_pct("DBN", "high"):.2f} %; the README says
-what the paper leaves open). Under `full`:
+what the paper leaves open). Under `full` (the paper has no such figures):
 
 {table("crash_percentage", "full")}
 ![crash % by ego speed]({figs["crash_by_speed"].name})
+
+Crash % at each ego speed over all its cut-in speeds and cases: under `jrc` the
+DBN and CC_human_driver look better than they are at high speed, where under `full`
+their curves rise far above FSM's and RSS's (the cases they ended early).
 
 ## 7. Model performance statistics across the critical scenarios
 
@@ -353,19 +468,28 @@ the paper's figures and the differences.
 Under `full`:
 
 {table("critical_scenarios", "full")}
+Under `full` the DBN's crashes and minTTCs equal CC_human_driver's, case for case, in
+{", ".join(r["pair"] for r in same) or "no pair"}: {same_text or "-"}. With closing speeds
+of 80 km/h and more, braking once the TTC is 2 s (CC_human_driver's reaction, which the
+DBN uses) comes too late however early the lateral evidence is.
 ## 8. Speed, deceleration and jerk of the five models at 90/10 km/h, 1.7 m/s, 41 m
 
 ![profiles]({figs["profiles"].name})
 
 Models that crash in this case: {", ".join(prof_crash) or "none"} (the paper shows the
-DBN avoiding it). The DBN starts releasing the pedal when P(LE) passes its threshold,
-before CC_human_driver, and then brakes with CC_human_driver's jerk-limited reaction.
+DBN avoiding it; x marks each crash). The DBN starts releasing the pedal when P(LE)
+passes its threshold, before CC_human_driver, and then brakes with CC_human_driver's
+jerk-limited reaction; look at how far each model's speed is from the cut-in car's
+(dash-dotted) when it crashes.
 
 ## 9. P(LE) over time in that case
 
 ![P(LE)]({figs["p_le"].name})
 
-The DBN's filtered probability of a lane change against its threshold, with the
-first unsafe steps of the DBN and of CC_human_driver.
+The DBN's filtered probability of a lane change against its threshold (log scale),
+with the first unsafe steps and the crashes of the DBN and of CC_human_driver. Look at
+where P(LE) crosses the threshold against the DBN's first unsafe step (its lateral
+danger, once the TTC is no longer above 2 s) and CC_human_driver's, which waits for
+the cars to overlap laterally.
 """
     return io.replace_atomic(out / "report.md", lambda f: f.write(text), mode="w")

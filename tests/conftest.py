@@ -10,8 +10,35 @@ import pytest
 import jaxcutin
 
 DATA = Path(__file__).parent / "data"
+# session fixtures that sweep whole grids: a test that uses one is in the slow tier
+SLOW_FIXTURES = {"grid_results", "dbn_grid", "reproduced", "swept"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests on whole grids are ``slow`` (besides those marked so); ``-m 'not slow'`` is
+    the fast tier a developer runs after every change."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 KEYS = ["model", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
 BASELINES = ["FSM", "RSS", "CC_human_driver", "Reg157"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled():
+    """Drop each module's compiled programs when it ends: they are not shared across
+    modules, and kept they add up (the suite's peak memory: 3.4 GB for the fast tier
+    without this)."""
+    yield
+    import gc
+
+    import jax
+
+    from jaxcutin import engine
+
+    engine._COMPILED.clear()
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture(scope="session")

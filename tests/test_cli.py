@@ -49,7 +49,11 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     assert len(files) == 15
     summ = pd.read_csv(out / "summary.csv")
     assert list(summ.columns) == ["scenario", "model", "protocol", "speed_range", "ego_kmh",
-                                  "cut_in_kmh", "cases", "crashes", "crash_pct", "avg_min_ttc"]
+                                  "cut_in_kmh", "cases", "crashes", "crash_pct", "avg_min_ttc",
+                                  "ended_early"]
+    # the cases CC_human_driver ended early are among those averaged, and counted beside
+    assert (summ["ended_early"] <= summ["cases"] - summ["crashes"]).all()
+    assert summ["ended_early"].sum() > 0
     assert summ["cases"].sum() == 15_930
     assert "23.4" in r.stdout  # CC_human_driver's low-speed crash % in the paper
 
@@ -197,6 +201,7 @@ def test_params_flag_errors_name_model_and_field(tmp_path, capsys, arg, content,
     assert not out.exists()  # refused before anything was written or compiled
 
 
+@pytest.mark.slow
 def test_compilation_cache_folder_and_switch(tmp_path, cases_file):
     env = {**os.environ, "JAXCUTIN_CACHE_DIR": str(tmp_path / "cache")}
     env.pop("JAXCUTIN_NO_CACHE", None)

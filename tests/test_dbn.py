@@ -23,6 +23,7 @@ CASES = pd.DataFrame({
 })
 
 
+@pytest.mark.slow
 def test_without_lateral_evidence_it_is_cc_human_driver():
     """P(LE) < 1 always, so threshold 1 switches LE off: the decision is CC_human_driver's."""
     off = {"DBN": dataclasses.replace(dbn.DBNParams(), threshold=1.0)}

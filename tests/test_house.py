@@ -133,4 +133,6 @@ def test_reproduce_tables_take_a_model_the_paper_lacks(monkeypatch):
     crit = reproduce.critical_scenarios(results, paper.tables())
     six = crit[crit["model"] == "Sixth"]
     assert len(six) == 8 and six["paper_crashes"].isna().all()
-    assert crit.loc[crit["model"] == "FSM", "paper_crashes"].notna().all()
+    fsm = crit[crit["model"] == "FSM"]
+    assert fsm.loc[fsm["protocol"] == "jrc", "paper_crashes"].notna().all()
+    assert fsm.loc[fsm["protocol"] == "full", "paper_crashes"].isna().all()  # jrc numbers

@@ -173,7 +173,7 @@ def test_sigmoid_factors_and_window_le_equal_the_table():
     np.testing.assert_allclose(np.asarray(by_factors), np.asarray(by_table), rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("k", [1, 5, 15])
+@pytest.mark.parametrize("k", [1, 5, pytest.param(15, marks=pytest.mark.slow)])
 def test_sliding_filter_equals_dense_filter_on_the_last_k_slices(k):
     """The paper's K-slice network: P(LE) from the last K readings only, from the prior."""
     grid = le.LEGrid()

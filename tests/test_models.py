@@ -120,6 +120,7 @@ CASES = pd.DataFrame({
 })
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", BASELINES)
 def test_jit_equals_no_jit(model):
     cases = scenario.make_cases(CASES.iloc[:2])

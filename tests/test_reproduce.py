@@ -28,8 +28,11 @@ def test_crash_percentage_table_equals_sweep(reproduced, swept, grid_results, db
         ours = jaxcutin.crash_table(res)
         for row in table[table["protocol"] == pr].itertuples():
             assert row.crash_pct == round(float(ours.loc[row.model, row.speed_range]), 2)
-            assert row.difference == pytest.approx(row.crash_pct - row.paper_crash_pct,
-                                                   abs=0.006)
+            if pr == "jrc":
+                assert row.difference == pytest.approx(row.crash_pct - row.paper_crash_pct,
+                                                       abs=0.006)
+            else:  # the paper's numbers are jrc numbers: never beside a full row
+                assert np.isnan(row.paper_crash_pct) and np.isnan(row.difference)
     # the jrc rows also equal the session's own sweeps of the grids
     jrc = pd.concat([grid_results, dbn_grid])
     direct = jrc.groupby(["model", "speed_range"])["crash"].mean() * 100
@@ -72,19 +75,27 @@ def test_report_shows_every_table_and_figure(reproduced):
         assert image[..., :3].std() > 0.05  # not blank
     for name in reproduce.TABLES:
         md = (reproduced / f"{name}.md").read_text()
-        first_row = md.splitlines()[2]  # a jrc row; the report leaves out the protocol
-        assert first_row.startswith("| jrc | ")
-        assert "| " + first_row[len("| jrc | "):] in report
+        tables = [b for b in md.split("\n\n") if b.startswith("| ")]
+        assert len(tables) >= 2  # jrc and full apart
+        for t in tables:
+            assert t in report  # the report shows the same tables
+            head = t.splitlines()[0]
+            assert head.count("|") - 1 <= 8  # at most 8 columns
+            assert "_" not in head.replace("CC_human_driver", "")  # readable headers
+        full = md[md.index("(protocol full)"):]
+        assert "paper" not in full  # the paper's numbers only beside jrc
 
 
 def test_figure_data_is_the_sweep_data(swept):
     jrc = swept["jrc"]
-    for model, (ttc, crashes) in figures.ttc_map_data(jrc, 110, 10).items():
+    for model, (ttc, crashes, ended) in figures.ttc_map_data(jrc, 110, 10).items():
         g = jrc[(jrc["model"] == model) & (jrc["ego_kmh"] == 110) & (jrc["cut_in_kmh"] == 10)]
         want = g.loc[g["crash"], ["long_dist", "lat_vel"]].reset_index(drop=True)
         pd.testing.assert_frame_equal(crashes, want)  # the crosses are exactly the crashes
-        assert np.isnan(ttc.to_numpy()).sum() == len(want)  # no colour under a cross
-        ok = g[~g["crash"]].iloc[0]
+        assert np.isnan(ttc.to_numpy()).sum() == len(want) + len(ended)  # no colour there
+        want_ended = g.loc[g["ended_early"] & ~g["crash"], ["long_dist", "lat_vel"]]
+        pd.testing.assert_frame_equal(ended, want_ended.reset_index(drop=True))
+        ok = g[~g["crash"] & ~g["ended_early"]].iloc[0]
         assert ttc.loc[ok["lat_vel"], ok["long_dist"]] == ok["min_ttc"]
     points = figures.crash_points_data(jrc, 90, 10)
     assert {m: len(p) for m, p in points.items()} == {

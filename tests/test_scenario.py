@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import jaxcutin
 from jaxcutin.scenarios import cut_in as scenario
 
 
@@ -66,3 +67,21 @@ def test_missing_columns_and_empty():
         scenario.validate_cases(pd.DataFrame([{k: v for k, v in GOOD.items() if k != "lat_vel"}]))
     with pytest.raises(ValueError, match="empty"):
         scenario.validate_cases(pd.DataFrame(columns=list(GOOD)))
+
+
+def test_ended_early_only_where_a_model_ends_the_case(grid_results, dbn_grid):
+    """``ended_early``: the model's early stop ended the case (protocol jrc) - only the
+    models that stop early ever do. The no-crash cases with minTTC 0 that did not end
+    early are cases where the cut-in car's side is exactly at the ego's (lateral gap
+    0.0 m: lateral speeds 0.5 and 1.0 m/s, whose sums reach 1.6 m exactly) while the
+    cars are alongside: touching, which JRC-FSM's overlap test does not count."""
+    jrc = pd.concat([grid_results, dbn_grid])
+    for name, g in jrc.groupby("model"):
+        assert g["ended_early"].any() == jaxcutin.models.get(name).stops_early, name
+        zero = g[~g["crash"] & (g["min_ttc"] == 0) & ~g["ended_early"]]
+        assert zero["lat_vel"].isin([0.5, 1.0]).all(), name
+    sample = jrc[jrc["model"] == "DBN"].iloc[::97][["ego_kmh", "cut_in_kmh", "long_dist",
+                                                      "lat_vel"]]
+    full = jaxcutin.sweep(models="all", cases=sample, protocol="full")
+    assert not full["ended_early"].any()
+    assert jaxcutin.sweep(models=["CC_human_driver"], cases=sample)["ended_early"].any()

@@ -328,7 +328,7 @@ class CutIn(Scenario):
     horizon_steps = HORIZON_SAMPLES
     result_columns = (
         "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
-        "crash", "crash_type", "min_ttc", "pfs", "cfs",
+        "crash", "crash_type", "min_ttc", "ended_early", "pfs", "cfs",
         "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
     )
     one_case_flags = {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
@@ -481,6 +481,10 @@ class CutIn(Scenario):
         res["crash"] = np.asarray(out["crash"])
         res["crash_type"] = np.asarray(out["crash_type"]).astype(np.int64)
         res["min_ttc"] = np.asarray(out["min_ttc_s"], dtype=np.float64)
+        # the model's early stop ended the loop before its last step (protocol jrc); the
+        # later samples are the ego's never-driven plan, which the minTTC reads
+        horizon = HORIZON_SAMPLES + lead_in_length(frame["lat_vel"].to_numpy())
+        res["ended_early"] = np.asarray(out["steps"]) < horizon
         nan = np.full(len(frame), np.nan)
         for k in ("pfs", "cfs"):
             res[k] = np.asarray(out[k], dtype=np.float64) if model.writes_fuzzy else nan
@@ -490,13 +494,17 @@ class CutIn(Scenario):
 
     def summary(self, results: pd.DataFrame) -> pd.DataFrame:
         """Per (model, protocol, range, ego, cut-in): cases, crashes, crash %, mean
-        minTTC of the non-crash cases."""
+        minTTC of the non-crash cases (as the paper's tables average it: the cases a
+        model ended early included), and how many of those non-crash cases ended early."""
         keys = ["model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh"]
         g = results.groupby(keys, sort=False)
         out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()
         out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
-        safe = results[~results["crash"]].groupby(keys, sort=False)["min_ttc"].mean()
-        return out.merge(safe.rename("avg_min_ttc").reset_index(), on=keys, how="left")
+        safe = results[~results["crash"]].groupby(keys, sort=False)
+        safe = safe.agg(avg_min_ttc=("min_ttc", "mean"), ended_early=("ended_early", "sum"))
+        out = out.merge(safe.reset_index(), on=keys, how="left")
+        out["ended_early"] = out["ended_early"].fillna(0).astype(np.int64)
+        return out
 
     def jrc_frames(self, results: pd.DataFrame):
         """``cut_in_{low,high}_speed/{model}_{ego}_{cut}.csv`` with the reference's header
@@ -526,11 +534,13 @@ class CutIn(Scenario):
         return len(trace) - 1  # the samples the reference's arrays hold, less the last
 
     def describe(self, model, outcome) -> list[str]:
-        crash = f"yes (type {outcome['crash_type']})" if outcome["crash"] else "no"
         fu = outcome["first_unsafe_s"]
         lines = [
-            f"crash: {crash}",
-            f"minTTC: {outcome['min_ttc']:.3f} s",
+            f"crash: yes, {CRASH_TYPES[int(outcome['crash_type'])]}" if outcome["crash"]
+            else "crash: no",
+            f"minTTC: {outcome['min_ttc']:.3f} s" + (
+                " (the case ended early: the later samples are the ego's plan, never driven)"
+                if outcome["ended_early"] else ""),
             "first unsafe step: " + ("never" if pd.isna(fu) else f"t = {fu:.1f} s"),
             f"peak deceleration: {outcome['peak_decel_mps2']:.2f} m/s^2, "
             f"peak jerk: {outcome['peak_jerk_mps3']:.2f} m/s^3",
@@ -540,6 +550,9 @@ class CutIn(Scenario):
         return lines
 
 
+CRASH_TYPES = {0: "none",  # JRC-FSM's crash types, from the cars' centres at the first overlap
+               1: "type 1 (the ego ahead of the cut-in car: the car cut into the ego)",
+               2: "type 2 (the ego behind the cut-in car: the ego ran into it)"}
 JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC",
                "pfs": "PFS", "cfs": "CFS"}
 SCENARIO = CutIn()
