@@ -1,4 +1,4 @@
-"""``jaxcutin`` command line: ``sweep`` and ``one-case``.
+"""``jaxcutin`` command line: ``sweep``, ``one-case``, ``reproduce``, ``tune``, ``boundary``.
 
 Arguments are checked (names, ranges, a writable ``--out``) before anything is
 compiled; errors print one line naming the parameter and exit with status 2.
@@ -100,6 +100,24 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=0.05, help="Adam's learning rate (default 0.05)")
     t.add_argument("--seed", type=int, default=0,
                    help="0: start at the paper's constants; other: a perturbed start")
+
+    b = sub.add_parser("boundary", parents=[common],
+                       help="crash boundaries: every crash interval of initial gap, to tol")
+    b.add_argument("--pair", action="append", metavar="EGO/CUT_IN",
+                   help="ego/cut-in speeds in km/h, e.g. 60/10 (repeatable), or 'grid' for "
+                        "the grids' 28 pairs (default: grid)")
+    b.add_argument("--lat-vel", default="0.1:2.0:0.1",
+                   help="lateral speeds start:stop:step in m/s, stop included "
+                        "(default 0.1:2.0:0.1)")
+    b.add_argument("--gap", default="1:130",
+                   help="initial gaps scanned, start:stop in m (default 1:130)")
+    b.add_argument("--tol", type=float, default=0.01,
+                   help="largest error of an interval's end, m (default 0.01)")
+    b.add_argument("--models", default=None,
+                   help="comma-separated model names, or 'all' (default: every cut-in model)")
+    b.add_argument("--protocol", default="jrc", help="jrc (default), full or both")
+    b.add_argument("--out", required=True, help="output folder")
+    _params_flags(b)
 
     o = sub.add_parser("one-case", parents=[common],
                        help="one case, with a per-step trace")
@@ -227,6 +245,77 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         f"compile {compile_s:.2f} s, run {run_s:.2f} s "
         f"({len(results):,} model-cases), total {time.perf_counter() - t_start:.2f} s"
     )
+    return 0
+
+
+def _pairs(values: list[str] | None) -> list | str:
+    if not values or values == ["grid"]:
+        return "grid"
+    pairs = []
+    for v in values:
+        if v == "grid":
+            raise ValueError("--pair grid cannot be combined with other --pair values")
+        try:
+            ego, cut = (float(x) for x in v.split("/"))
+        except ValueError:
+            raise ValueError(f"--pair must be EGO/CUT_IN in km/h (e.g. 60/10) or grid; got "
+                             f"{v!r}") from None
+        pairs.append((ego, cut))
+    return pairs
+
+
+BOUNDARY_FLAGS = {"pairs": "--pair", "pair": "--pair", "lat_vel": "--lat-vel", "gap": "--gap",
+                  "tol": "--tol", "protocol": "--protocol"}
+
+
+def cmd_boundary(a: argparse.Namespace) -> int:
+    from . import boundaries as bd
+
+    t0 = time.perf_counter()
+    try:
+        pairs = _pairs(a.pair)
+        lat = bd.parse_range(a.lat_vel, "--lat-vel")
+        gap = bd.parse_range(a.gap, "--gap")
+        if len(gap) != 2:
+            raise ValueError(f"--gap must be start:stop (no step); got {a.gap!r}")
+        if a.protocol not in ("jrc", "full", "both"):
+            raise ValueError(f"--protocol must be one of jrc, full, both; got {a.protocol!r}")
+        bd.check_args(bd.grid_pairs() if pairs == "grid" else pairs, lat, gap, a.tol)
+        names = api.scenario_models("cut_in", a.models)
+        params = _model_params(a, names)
+        out = io.check_out_dir(a.out)
+    except (ValueError, TypeError) as e:
+        msg = str(e)
+        for name, flag in BOUNDARY_FLAGS.items():
+            if msg.startswith(name + " "):
+                msg = flag + msg[len(name):]
+                break
+        raise UsageError(_flagged(msg)) from None
+    n_pairs = 28 if pairs == "grid" else len(pairs)
+    _err(f"jaxcutin boundary: {n_pairs} pairs x {len(lat)} lateral speeds, gaps "
+         f"{gap[0]:g} to {gap[1]:g} m to {a.tol:g} m, models {', '.join(names)}")
+    df = bd.boundary(pairs, lat, tuple(gap), a.tol, names, a.protocol, params,
+                     progress=_err)
+    io.write_csv_atomic(df, out / "boundary.csv")
+    dis = bd.disagreement(df)
+    io.write_csv_atomic(dis, out / "disagreement.csv")
+    grid = api.case_frame("all")
+    for (ego, cut), _ in df.groupby(["ego_kmh", "cut_in_kmh"], sort=False):
+        in_grid = grid[(grid["ego_kmh"] == ego) & (grid["cut_in_kmh"] == cut)]
+        seen = None
+        proto = "jrc" if a.protocol == "both" else a.protocol
+        if len(in_grid):
+            seen = api.sweep(models=names, cases=in_grid[["ego_kmh", "cut_in_kmh", "long_dist",
+                                                           "lat_vel"]], params=params,
+                             protocol=proto)
+        bd.plot_pair(df, out / f"boundary_{ego:g}_{cut:g}.png", ego, cut, proto, seen)
+    bd.plot_avoidable_ttc(df, out / "avoidable_ttc.png",
+                          "jrc" if a.protocol == "both" else a.protocol)
+    at = df.attrs
+    print(f"{len(df):,} rows ({int(df['crash_from_m'].notna().sum()):,} crash intervals) in "
+          f"{out / 'boundary.csv'}; {at['sweeps']} batched sweeps, {at['cases_run']:,} cases, "
+          f"coarse step {at['coarse_step_m']:.3f} m, {at['seconds']:.1f} s; total "
+          f"{time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -373,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_reproduce(args)
         if args.command == "tune":
             return cmd_tune(args)
+        if args.command == "boundary":
+            return cmd_boundary(args)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")

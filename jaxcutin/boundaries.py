@@ -1,0 +1,375 @@
+"""Crash boundaries: every interval of initial gap in which a cut-in case crashes.
+
+For each (model, protocol, ego speed, cut-in speed, lateral speed) line, the crash
+outcome is a function of the initial gap ``long_dist``. :func:`boundary` finds every
+interval of gap in which it is a crash, each end to within ``tol`` metres:
+
+1. a coarse scan: every line at gaps ``COARSE_STEP_M`` (0.25 m) apart, all lines of a
+   model in one batched sweep;
+2. bisection of every sign change between neighbouring coarse gaps, all of them at
+   once: one batched sweep per halving (about 5 for 1 cm), the same batch size every
+   time, so one compiled program;
+3. the crash type at each interval's middle (one more batch).
+
+An interval's reported ends are crash cases within ``tol`` of the last no-crash
+case (or the range's end, where the crash reaches it). An interval narrower than the
+coarse step, or a gap in one, could fall between two coarse gaps and be missed: the
+coarse step is not a proof. The tests compare every end with a sweep every 1 cm on
+lines of every model (no difference outside ``tol`` of an end), and ``coarse_step``
+can be made finer.
+
+Nothing here changes a number: every outcome is the engine's, as :func:`jaxcutin.sweep`
+gives it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable, Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from . import api
+from .scenarios import cut_in
+
+COARSE_STEP_M = 0.25
+COLUMNS = ("model", "protocol", "ego_kmh", "cut_in_kmh", "lat_vel", "crash_from_m",
+           "crash_to_m", "crash_from_ttc_s", "crash_to_ttc_s", "crash_type")
+
+
+def grid_pairs() -> list[tuple[float, float]]:
+    """The grids' 28 (ego, cut-in) pairs, in km/h, low grid first."""
+    frame = api.case_frame("all")
+    pairs = frame[["ego_kmh", "cut_in_kmh"]].drop_duplicates()
+    return [(float(e), float(c)) for e, c in pairs.itertuples(index=False)]
+
+
+def check_args(pairs, lat_vels, gap, tol, coarse_step=COARSE_STEP_M) -> None:
+    """Raise ``ValueError`` naming the argument and its allowed range."""
+    if not len(pairs):
+        raise ValueError("pairs must hold at least one (ego_kmh, cut_in_kmh) pair")
+    lo_e, hi_e = cut_in.RANGES["ego_kmh"][:2]
+    for ego, cut in pairs:
+        if not (np.isfinite(ego) and lo_e <= ego <= hi_e):
+            raise ValueError(f"pair ego speed must be in [{lo_e:g}, {hi_e:g}] km/h; got {ego:g}")
+        if not (np.isfinite(cut) and 0 <= cut < ego):
+            raise ValueError("pair cut-in speed must be in [0, ego speed) km/h (the cut-in "
+                             f"car is the slower one); got {ego:g}/{cut:g}")
+    lat = np.asarray(lat_vels, dtype=np.float64)
+    lo_l, hi_l = cut_in.RANGES["lat_vel"][:2]
+    if lat.size == 0:
+        raise ValueError("lat_vel must hold at least one lateral speed")
+    if not (np.isfinite(lat).all() and (lat >= lo_l).all() and (lat <= hi_l).all()):
+        bad = lat[~(np.isfinite(lat) & (lat >= lo_l) & (lat <= hi_l))][0]
+        raise ValueError(f"lat_vel must be in [{lo_l:g}, {hi_l:g}] m/s; got {bad:g}")
+    g0, g1 = (float(x) for x in gap)
+    lo_g, hi_g = cut_in.RANGES["long_dist"][:2]
+    if not (np.isfinite(g0) and np.isfinite(g1) and lo_g <= g0 < g1 <= hi_g):
+        raise ValueError(f"gap must be a range start < stop within [{lo_g:g}, {hi_g:g}] m; "
+                         f"got {g0:g}:{g1:g}")
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be > 0 m; got {tol!r}")
+    if not (np.isfinite(coarse_step) and coarse_step > 0):
+        raise ValueError(f"coarse step must be > 0 m; got {coarse_step!r}")
+
+
+def parse_range(text: str, flag: str, step_required: bool = False) -> np.ndarray:
+    """``start:stop[:step]`` (stop included) as an array; errors name ``flag``."""
+    parts = text.split(":")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"{flag} must be start:stop[:step] in numbers; got {text!r}") from None
+    if len(values) not in (2, 3) or (step_required and len(values) != 3):
+        raise ValueError(f"{flag} must be start:stop{'' if step_required else '[:'}"
+                         f"{':step' if step_required else 'step]'}; got {text!r}")
+    start, stop = values[:2]
+    if not (np.isfinite(start) and np.isfinite(stop)) or stop < start:
+        raise ValueError(f"{flag}: the range {text!r} is inverted or not finite (start must "
+                         "be <= stop)")
+    if len(values) == 2:
+        return np.array([start, stop])
+    step = values[2]
+    if not (np.isfinite(step) and step > 0):
+        raise ValueError(f"{flag}: the step must be > 0; got {text!r}")
+    n = int(np.floor((stop - start) / step + 1e-9)) + 1
+    return np.round(start + step * np.arange(n), 10)
+
+
+def _outcomes(model: str, frame: pd.DataFrame, params, protocol: str, dtype: str,
+              size: int | None = None) -> dict:
+    """Crash and type of each case; padded to ``size`` cases (repeating the first), so
+    that batches of different sizes run one compiled program."""
+    n = len(frame)
+    if size is not None and size > n:
+        frame = pd.concat([frame, frame.iloc[np.zeros(size - n, dtype=int)]],
+                          ignore_index=True)
+    execute, _ = api.prepare("cut_in", model, frame, params, dtype, protocol)
+    out = execute()
+    return {"crash": np.asarray(out["crash"])[:n],
+            "crash_type": np.asarray(out["crash_type"])[:n]}
+
+
+def _batch(n: int) -> int:
+    """The padded size of a refinement batch: a multiple of 1,024 cases."""
+    return max(1024, -(-n // 1024) * 1024)
+
+
+def _cases(lines: pd.DataFrame, idx: np.ndarray, gaps: np.ndarray) -> pd.DataFrame:
+    sel = lines.iloc[idx]
+    return pd.DataFrame({"ego_kmh": sel["ego_kmh"].to_numpy(),
+                         "cut_in_kmh": sel["cut_in_kmh"].to_numpy(),
+                         "long_dist": np.asarray(gaps, dtype=np.float64),
+                         "lat_vel": sel["lat_vel"].to_numpy()})
+
+
+def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
+             lat_vels: Iterable[float] = np.round(np.arange(0.1, 2.0001, 0.1), 10),
+             gap: tuple[float, float] = (1.0, 130.0), tol: float = 0.01,
+             models: Iterable[str] | str | None = None, protocol: str = "jrc",
+             params=None, dtype: str = "float64",
+             progress: Callable[[str], None] | None = None,
+             coarse_step: float = COARSE_STEP_M) -> pd.DataFrame:
+    """Every crash interval of initial gap per (model, protocol, pair, lateral speed).
+
+    ``pairs``: (ego, cut-in) speeds in km/h, or ``"grid"`` for the grids' 28 pairs;
+    ``lat_vels`` in m/s; ``gap`` the range scanned (m, both ends included); ``tol``
+    the largest error of an end (m); ``protocol`` ``"jrc"``, ``"full"`` or ``"both"``.
+    One row per interval (columns :data:`COLUMNS`), a line without a crash once with
+    empty ends; TTC ends are the gap over the speed difference. ``df.attrs`` holds the
+    coarse step, the number of sweeps and cases run, and the seconds taken.
+    """
+    pairs = grid_pairs() if isinstance(pairs, str) and pairs == "grid" else list(pairs)
+    lat = np.asarray(list(lat_vels), dtype=np.float64)
+    check_args(pairs, lat, gap, tol, coarse_step)
+    names = api.scenario_models("cut_in", models)
+    protocols = list(api.PROTOCOLS) if protocol == "both" else [api.check_protocol(protocol)]
+    api.check_dtype(dtype)
+    all_params = api.check_params(names, params)
+    g0, g1 = (float(x) for x in gap)
+    n_coarse = int(np.ceil((g1 - g0) / coarse_step - 1e-9)) + 1
+    gaps = np.linspace(g0, g1, n_coarse)  # both ends included, step <= coarse_step
+    lines = pd.DataFrame([(e, c, v) for (e, c), v in itertools.product(pairs, lat)],
+                         columns=["ego_kmh", "cut_in_kmh", "lat_vel"])
+    n_lines = len(lines)
+    t0 = time.perf_counter()
+    rows, sweeps, cases_run = [], 0, 0
+    for name, proto in itertools.product(names, protocols):
+        p = all_params[name]
+        li = np.repeat(np.arange(n_lines), n_coarse)
+        coarse = _outcomes(name, _cases(lines, li, np.tile(gaps, n_lines)), p, proto, dtype)
+        crash = coarse["crash"].reshape(n_lines, n_coarse)
+        sweeps, cases_run = sweeps + 1, cases_run + li.size
+        # every sign change between neighbouring coarse gaps, bisected together
+        line, i = np.nonzero(crash[:, 1:] != crash[:, :-1])
+        lo, hi = gaps[i].copy(), gaps[i + 1].copy()
+        lo_crash = crash[line, i]
+        size = _batch(max(line.size, int(crash.any(axis=1).sum() + line.size)))
+        while line.size and (hi - lo).max() > tol:
+            mid = (lo + hi) / 2
+            c = _outcomes(name, _cases(lines, line, mid), p, proto, dtype, size)["crash"]
+            sweeps, cases_run = sweeps + 1, cases_run + line.size
+            same = c == lo_crash
+            lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+        # the crash side of each change: its first crash gap (no crash -> crash) or last
+        end = np.where(lo_crash, lo, hi)
+        ivals = _intervals(crash, gaps, line, i, lo_crash, end)
+        mids = np.array([(a + b) / 2 for _, a, b in ivals])
+        kinds = (_outcomes(name, _cases(lines, np.array([k for k, _, _ in ivals]), mids),
+                           p, proto, dtype, size)["crash_type"] if ivals else np.array([]))
+        if ivals:
+            sweeps, cases_run = sweeps + 1, cases_run + len(ivals)
+        found = set()
+        for (k, a, b), kind in zip(ivals, kinds, strict=True):
+            found.add(k)
+            rows.append(_row(name, proto, lines.iloc[k], a, b, int(kind)))
+        for k in sorted(set(range(n_lines)) - found):
+            rows.append(_row(name, proto, lines.iloc[k], np.nan, np.nan, 0))
+        if progress:
+            progress(f"{name}, {proto}: {n_lines} lines, {len(ivals)} crash intervals "
+                     f"({time.perf_counter() - t0:.1f} s)")
+    df = pd.DataFrame(rows, columns=list(COLUMNS))
+    df = df.sort_values(["model", "protocol", "ego_kmh", "cut_in_kmh", "lat_vel",
+                         "crash_from_m"], kind="stable", key=_model_order(names))
+    df = df.reset_index(drop=True)
+    df.attrs.update(coarse_step_m=float(gaps[1] - gaps[0]) if n_coarse > 1 else 0.0,
+                    tol_m=float(tol), sweeps=sweeps, cases_run=int(cases_run),
+                    seconds=time.perf_counter() - t0, gap=(g0, g1), lines=n_lines)
+    return df
+
+
+def _model_order(names):
+    order = {n: i for i, n in enumerate(names)}
+
+    def key(col):
+        return col.map(order) if col.name == "model" else col
+    return key
+
+
+def _intervals(crash, gaps, line, i, lo_crash, end):
+    """``[(line, from, to)]``: each line's runs of coarse crash points, with refined ends."""
+    refined = {(int(k), int(j)): float(e) for k, j, e in zip(line, i, end, strict=True)}
+    out = []
+    for k in np.unique(np.nonzero(crash)[0]):
+        row = crash[k]
+        j = 0
+        while j < row.size:
+            if not row[j]:
+                j += 1
+                continue
+            start = j
+            while j < row.size and row[j]:
+                j += 1
+            a = gaps[0] if start == 0 else refined[(int(k), start - 1)]
+            b = gaps[-1] if j == row.size else refined[(int(k), j - 1)]
+            out.append((int(k), a, b))
+    return out
+
+
+def _row(model, protocol, line, a, b, kind) -> dict:
+    dv = (line["ego_kmh"] - line["cut_in_kmh"]) / 3.6
+    return {"model": model, "protocol": protocol, "ego_kmh": line["ego_kmh"],
+            "cut_in_kmh": line["cut_in_kmh"], "lat_vel": line["lat_vel"],
+            "crash_from_m": a, "crash_to_m": b, "crash_from_ttc_s": a / dv,
+            "crash_to_ttc_s": b / dv, "crash_type": kind}
+
+
+def inside(df: pd.DataFrame, model: str, protocol: str, ego, cut, lat, gaps) -> np.ndarray:
+    """Whether each gap lies in one of the line's crash intervals (ends included)."""
+    g = df[(df["model"] == model) & (df["protocol"] == protocol) & (df["ego_kmh"] == ego)
+           & (df["cut_in_kmh"] == cut) & (df["lat_vel"] == lat)].dropna(subset=["crash_from_m"])
+    gaps = np.asarray(gaps, dtype=np.float64)
+    hit = np.zeros(gaps.shape, dtype=bool)
+    for a, b in zip(g["crash_from_m"], g["crash_to_m"], strict=True):
+        hit |= (gaps >= a) & (gaps <= b)
+    return hit
+
+
+def _measure(ivals: list[tuple[float, float]]) -> float:
+    return sum(b - a for a, b in ivals)
+
+
+def _intersect(x, y):
+    out = []
+    for a, b in x:
+        for c, d in y:
+            lo, hi = max(a, c), min(b, d)
+            if hi > lo:
+                out.append((lo, hi))
+    return out
+
+
+def disagreement(df: pd.DataFrame) -> pd.DataFrame:
+    """For each pair of models, protocol and (ego, cut-in) pair: the area of (lateral
+    speed, gap) where one crashes and the other does not (m x m/s), each lateral speed
+    standing for its share of the lateral-speed range (half the spacing on each side)."""
+    rows = []
+    models = list(dict.fromkeys(df["model"]))
+    for (proto, ego, cut), g in df.groupby(["protocol", "ego_kmh", "cut_in_kmh"], sort=False):
+        lats = np.sort(g["lat_vel"].unique())
+        width = np.gradient(lats) if lats.size > 1 else np.ones(1)
+        ivals = {(m, v): [(a, b) for a, b in zip(s["crash_from_m"], s["crash_to_m"],
+                                                 strict=True) if np.isfinite(a)]
+                 for (m, v), s in g.groupby(["model", "lat_vel"])}
+        for a, b in itertools.combinations(models, 2):
+            a_only = b_only = 0.0
+            for v, w in zip(lats, width, strict=True):
+                x, y = ivals.get((a, v), []), ivals.get((b, v), [])
+                both = _measure(_intersect(x, y))
+                a_only += w * (_measure(x) - both)
+                b_only += w * (_measure(y) - both)
+            rows.append({"model_a": a, "model_b": b, "protocol": proto, "ego_kmh": ego,
+                         "cut_in_kmh": cut, "a_only_area": a_only, "b_only_area": b_only,
+                         "disagreement_area": a_only + b_only})
+    return pd.DataFrame(rows)
+
+
+# ---- pictures -----------------------------------------------------------------------------
+
+def plot_pair(df: pd.DataFrame, path, ego: float, cut: float, protocol: str = "jrc",
+              grid: pd.DataFrame | None = None):
+    """Each model's crash region over (lateral speed, gap) as a filled outline, all models
+    in one panel; ``grid`` (sweep rows of the grid's cases of this pair): their crash cases
+    as faint points, to show what the grid saw."""
+    from .figures import _plt, _save, style
+
+    plt = _plt()
+    g = df[(df["ego_kmh"] == ego) & (df["cut_in_kmh"] == cut) & (df["protocol"] == protocol)]
+    lats = np.sort(g["lat_vel"].unique())
+    half = (np.min(np.diff(lats)) / 2) if lats.size > 1 else 0.05
+    fig, ax = plt.subplots(figsize=(10, 6.5), constrained_layout=True)
+    from matplotlib.patches import Patch
+
+    handles = []
+    for model in dict.fromkeys(g["model"]):
+        colour, marker = style(model)
+        m = g[(g["model"] == model)].dropna(subset=["crash_from_m"])
+        for _, r in m.iterrows():
+            ax.fill_between([r["lat_vel"] - half, r["lat_vel"] + half], r["crash_from_m"],
+                            r["crash_to_m"], color=colour, alpha=0.12, lw=0)
+        # the outline: each interval's ends, joined across lateral speeds
+        for _, part in m.groupby(m.groupby("lat_vel").cumcount()):
+            for col in ("crash_from_m", "crash_to_m"):
+                ax.step(part["lat_vel"], part[col], where="mid", color=colour, lw=1.6,
+                        alpha=0.9)
+        area = sum((r["crash_to_m"] - r["crash_from_m"]) for _, r in m.iterrows()) * 2 * half
+        handles.append(Patch(facecolor=colour, alpha=0.35, edgecolor=colour,
+                             label=f"{model} (crash area {area:.1f} m·m/s)"))
+        if grid is not None:
+            pts = grid[(grid["model"] == model) & grid["crash"]]
+            ax.scatter(pts["lat_vel"], pts["long_dist"], s=6, color=colour, alpha=0.25,
+                       marker=marker, linewidths=0.5)
+    if grid is not None:
+        handles.append(plt.Line2D([], [], ls="", marker=".", color="grey", alpha=0.5,
+                                  label="the grid's crash cases (faint)"))
+    ax.legend(handles=handles, loc="upper right", fontsize=9)
+    ax.set_xlabel("lateral speed (m/s)")
+    ax.set_ylabel("initial gap (m)")
+    ax.set_ylim(*df.attrs.get("gap", (None, None)))
+    ax.grid(alpha=0.3)
+    ax.set_title(f"Crash regions at ego {ego:g} km/h, cut-in {cut:g} km/h (protocol "
+                 f"{protocol}; ends to {df.attrs.get('tol_m', 0) * 100:g} cm)")
+    return _save(fig, path)
+
+
+def plot_avoidable_ttc(df: pd.DataFrame, path, protocol: str = "jrc"):
+    """R157-style: per ego speed (its slowest cut-in), the TTC at the start of the cut-in
+    above which every gap is collision-free, against the lateral speed, per model."""
+    from .figures import _plt, _save, style
+
+    plt = _plt()
+    g = df[df["protocol"] == protocol]
+    pairs = (g[["ego_kmh", "cut_in_kmh"]].drop_duplicates().sort_values(["ego_kmh",
+                                                                         "cut_in_kmh"]))
+    pairs = pairs.groupby("ego_kmh").first().reset_index()
+    n = len(pairs)
+    ncol = min(n, 4)
+    nrow = -(-n // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.8 * nrow), squeeze=False,
+                             sharey=True, constrained_layout=True)
+    for ax, (_, pr) in zip(axes.flat, pairs.iterrows(), strict=False):
+        line = g[(g["ego_kmh"] == pr["ego_kmh"]) & (g["cut_in_kmh"] == pr["cut_in_kmh"])]
+        end = df.attrs.get("gap", (np.nan, np.nan))[1]
+        for model in dict.fromkeys(line["model"]):
+            by = line[line["model"] == model].groupby("lat_vel")
+            m, last = by["crash_to_ttc_s"].max(), by["crash_to_m"].max()
+            colour, marker = style(model)
+            ax.plot(m.index, m.fillna(0.0).to_numpy(), color=colour, marker=marker, ms=3,
+                    lw=1.4, label=model)
+            cut_off = last.to_numpy() >= end  # the crash reaches the scanned range's end
+            ax.scatter(m.index[cut_off], m.to_numpy()[cut_off], s=60, facecolors="none",
+                       edgecolors=colour, zorder=4)
+        ax.set_title(f"ego {pr['ego_kmh']:g}, cut-in {pr['cut_in_kmh']:g} km/h", fontsize=10)
+        ax.set_xlabel("lateral speed (m/s)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.set_axis_off()
+    for ax in axes[:, 0]:
+        ax.set_ylabel("TTC at the cut-in's start\nabove which no crash (s)")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"Avoidable TTC against lateral speed (protocol {protocol}; 0: no crash at "
+                 "any gap; circled: the crash reaches the end of the gaps scanned, so at least "
+                 "this)", fontsize=10)
+    return _save(fig, path)
