@@ -34,6 +34,7 @@ def test_without_lateral_evidence_it_is_cc_human_driver():
         pd.testing.assert_frame_equal(ours[cols], cc[cols])
 
 
+@pytest.mark.slow
 def test_lateral_evidence_brakes_earlier():
     ours = jaxcutin.sweep(models=["DBN"], cases=CASES)
     cc = jaxcutin.sweep(models=["CC_human_driver"], cases=CASES)
@@ -78,6 +79,7 @@ def test_no_crash_added_relative_to_cc_human_driver(dbn_grid, grid_results):
             cc.loc[cc.speed_range == r, "crash"].mean() / 2
 
 
+@pytest.mark.slow
 def test_threshold_is_the_calibration_fit_outside_the_grids():
     grid = jaxcutin.api.case_frame("all")
     assert calibrate.EGO_KMH not in set(grid["ego_kmh"])  # the calibration cases are off-grid

@@ -136,3 +136,25 @@ def test_reproduce_tables_take_a_model_the_paper_lacks(monkeypatch):
     fsm = crit[crit["model"] == "FSM"]
     assert fsm.loc[fsm["protocol"] == "jrc", "paper_crashes"].notna().all()
     assert fsm.loc[fsm["protocol"] == "full", "paper_crashes"].isna().all()  # jrc numbers
+
+
+def test_figures_and_crash_maps_draw_from_a_small_sweep(tmp_path):
+    """The fast tier's check of the drawing code (the slow tier draws the paper's)."""
+    import matplotlib.image as mpimg
+
+    from jaxcutin import plots
+
+    grid = jaxcutin.api.case_frame("low")
+    pair = grid[(grid["ego_kmh"] == 60) & (grid["cut_in_kmh"] == 10)].iloc[::3]
+    res = jaxcutin.sweep(models=["CC_human_driver", "DBN"], cases=pair.iloc[:, 1:])
+    res["speed_range"] = "low"
+    full = jaxcutin.sweep(models=["CC_human_driver", "DBN"], cases=pair.iloc[:, 1:],
+                          protocol="full").assign(speed_range="low")
+    paths = [figures.ttc_maps(res, tmp_path / "ttc.png", 60, 10),
+             figures.crash_points(res, tmp_path / "crashes.png", 60, 10),
+             figures.dbn_vs_cc({"jrc": res, "full": full}, tmp_path / "vs.png", 60, 10)[0],
+             figures.crash_by_speed({"jrc": res, "full": full}, tmp_path / "speed.png"),
+             plots.crash_maps(res, "cut_in", tmp_path / "map.png")]
+    for p in paths:
+        image = mpimg.imread(p)
+        assert image.shape[0] > 300 and image[..., :3].std() > 0.05, p

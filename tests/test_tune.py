@@ -35,6 +35,7 @@ def test_label_loss_gradient_equals_finite_differences(samples):
         assert g[i] == pytest.approx(fd, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_loss_and_refits_the_threshold():
     r = tune.tune(steps=40, lr=0.05)
     assert r.losses[-1] < 0.5 * r.losses[0]
