@@ -46,6 +46,11 @@ def grid_pairs() -> list[tuple[float, float]]:
     return [(float(e), float(c)) for e, c in pairs.itertuples(index=False)]
 
 
+TOL_MIN_M = 1e-6  # below this, halving a gap near 100 m stops at float64's spacing
+MAX_LAT_VELS = 2_000
+MAX_COARSE_CASES = 20_000_000  # lines x coarse gaps of one batched sweep (memory)
+
+
 def check_args(pairs, lat_vels, gap, tol, coarse_step=COARSE_STEP_M) -> None:
     """Raise ``ValueError`` naming the argument and its allowed range."""
     if not len(pairs):
@@ -61,6 +66,9 @@ def check_args(pairs, lat_vels, gap, tol, coarse_step=COARSE_STEP_M) -> None:
     lo_l, hi_l = cut_in.RANGES["lat_vel"][:2]
     if lat.size == 0:
         raise ValueError("lat_vel must hold at least one lateral speed")
+    if lat.size > MAX_LAT_VELS:
+        raise ValueError(f"lat_vel must hold at most {MAX_LAT_VELS:,} lateral speeds; got "
+                         f"{lat.size:,} (a larger step)")
     if not (np.isfinite(lat).all() and (lat >= lo_l).all() and (lat <= hi_l).all()):
         bad = lat[~(np.isfinite(lat) & (lat >= lo_l) & (lat <= hi_l))][0]
         raise ValueError(f"lat_vel must be in [{lo_l:g}, {hi_l:g}] m/s; got {bad:g}")
@@ -69,31 +77,41 @@ def check_args(pairs, lat_vels, gap, tol, coarse_step=COARSE_STEP_M) -> None:
     if not (np.isfinite(g0) and np.isfinite(g1) and lo_g <= g0 < g1 <= hi_g):
         raise ValueError(f"gap must be a range start < stop within [{lo_g:g}, {hi_g:g}] m; "
                          f"got {g0:g}:{g1:g}")
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be > 0 m; got {tol!r}")
+    if not (np.isfinite(tol) and tol >= TOL_MIN_M):
+        raise ValueError(f"tol must be >= {TOL_MIN_M:g} m; got {tol!r}")
     if not (np.isfinite(coarse_step) and coarse_step > 0):
-        raise ValueError(f"coarse step must be > 0 m; got {coarse_step!r}")
+        raise ValueError(f"gap step (the coarse scan's) must be > 0 m; got {coarse_step!r}")
+    n = len(set(map(tuple, pairs))) * np.unique(lat).size * ((g1 - g0) / coarse_step + 1)
+    if n > MAX_COARSE_CASES:
+        raise ValueError(f"gap step {coarse_step:g} m gives {n:,.0f} cases a model in the "
+                         f"coarse scan, more than {MAX_COARSE_CASES:,}: a larger gap step, "
+                         "fewer lateral speeds or pairs")
 
 
-def parse_range(text: str, flag: str, step_required: bool = False) -> np.ndarray:
-    """``start:stop[:step]`` (stop included) as an array; errors name ``flag``."""
+def parse_range(text: str, flag: str, default_step: float | None = None):
+    """``start:stop[:step]`` (stop included), or one number: ``(start, stop, step)`` with
+    ``default_step`` where no step is given; errors name ``flag``."""
     parts = text.split(":")
     try:
         values = [float(p) for p in parts]
     except ValueError:
         raise ValueError(f"{flag} must be start:stop[:step] in numbers; got {text!r}") from None
-    if len(values) not in (2, 3) or (step_required and len(values) != 3):
-        raise ValueError(f"{flag} must be start:stop{'' if step_required else '[:'}"
-                         f"{':step' if step_required else 'step]'}; got {text!r}")
+    if len(values) == 1 and default_step is not None:
+        values = [values[0], values[0]]
+    if len(values) not in (2, 3):
+        raise ValueError(f"{flag} must be start:stop[:step]; got {text!r}")
     start, stop = values[:2]
     if not (np.isfinite(start) and np.isfinite(stop)) or stop < start:
         raise ValueError(f"{flag}: the range {text!r} is inverted or not finite (start must "
                          "be <= stop)")
-    if len(values) == 2:
-        return np.array([start, stop])
-    step = values[2]
-    if not (np.isfinite(step) and step > 0):
+    step = values[2] if len(values) == 3 else default_step
+    if step is not None and not (np.isfinite(step) and step > 0):
         raise ValueError(f"{flag}: the step must be > 0; got {text!r}")
+    return start, stop, step
+
+
+def values(start: float, stop: float, step: float) -> np.ndarray:
+    """``start, start + step, ...`` up to ``stop`` included (rounded to 10 decimals)."""
     n = int(np.floor((stop - start) / step + 1e-9)) + 1
     return np.round(start + step * np.arange(n), 10)
 
@@ -144,6 +162,8 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
     pairs = grid_pairs() if isinstance(pairs, str) and pairs == "grid" else list(pairs)
     lat = np.asarray(list(lat_vels), dtype=np.float64)
     check_args(pairs, lat, gap, tol, coarse_step)
+    pairs = list(dict.fromkeys((float(e), float(c)) for e, c in pairs))  # each line once
+    lat = np.unique(lat)
     names = api.scenario_models("cut_in", models)
     protocols = list(api.PROTOCOLS) if protocol == "both" else [api.check_protocol(protocol)]
     api.check_dtype(dtype)
@@ -169,6 +189,8 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
         size = _batch(max(line.size, int(crash.any(axis=1).sum() + line.size)))
         while line.size and (hi - lo).max() > tol:
             mid = (lo + hi) / 2
+            if ((mid == lo) | (mid == hi)).all():  # float64's spacing: nothing to halve
+                break
             c = _outcomes(name, _cases(lines, line, mid), p, proto, dtype, size)["crash"]
             sweeps, cases_run = sweeps + 1, cases_run + line.size
             same = c == lo_crash
@@ -261,15 +283,24 @@ def _intersect(x, y):
     return out
 
 
+def lat_widths(lats: np.ndarray) -> np.ndarray:
+    """Each lateral speed's share of the range: half the spacing to each neighbour (the
+    ends half a spacing; one speed alone: 1, so an area is then a length of gap)."""
+    if lats.size < 2:
+        return np.ones(lats.size)
+    mids = (lats[1:] + lats[:-1]) / 2
+    return np.diff(np.concatenate([[lats[0]], mids, [lats[-1]]]))
+
+
 def disagreement(df: pd.DataFrame) -> pd.DataFrame:
     """For each pair of models, protocol and (ego, cut-in) pair: the area of (lateral
     speed, gap) where one crashes and the other does not (m x m/s), each lateral speed
-    standing for its share of the lateral-speed range (half the spacing on each side)."""
+    standing for its share of the lateral-speed range (:func:`lat_widths`)."""
     rows = []
     models = list(dict.fromkeys(df["model"]))
     for (proto, ego, cut), g in df.groupby(["protocol", "ego_kmh", "cut_in_kmh"], sort=False):
         lats = np.sort(g["lat_vel"].unique())
-        width = np.gradient(lats) if lats.size > 1 else np.ones(1)
+        width = lat_widths(lats)
         ivals = {(m, v): [(a, b) for a, b in zip(s["crash_from_m"], s["crash_to_m"],
                                                  strict=True) if np.isfinite(a)]
                  for (m, v), s in g.groupby(["model", "lat_vel"])}
@@ -314,7 +345,9 @@ def plot_pair(df: pd.DataFrame, path, ego: float, cut: float, protocol: str = "j
             for col in ("crash_from_m", "crash_to_m"):
                 ax.step(part["lat_vel"], part[col], where="mid", color=colour, lw=1.6,
                         alpha=0.9)
-        area = sum((r["crash_to_m"] - r["crash_from_m"]) for _, r in m.iterrows()) * 2 * half
+        width = dict(zip(lats, lat_widths(lats), strict=True))
+        area = sum((r["crash_to_m"] - r["crash_from_m"]) * width[r["lat_vel"]]
+                   for _, r in m.iterrows())
         handles.append(Patch(facecolor=colour, alpha=0.35, edgecolor=colour,
                              label=f"{model} (crash area {area:.1f} m·m/s)"))
         if grid is not None:

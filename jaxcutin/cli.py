@@ -107,12 +107,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="ego/cut-in speeds in km/h, e.g. 60/10 (repeatable), or 'grid' for "
                         "the grids' 28 pairs (default: grid)")
     b.add_argument("--lat-vel", default="0.1:2.0:0.1",
-                   help="lateral speeds start:stop:step in m/s, stop included "
-                        "(default 0.1:2.0:0.1)")
+                   help="lateral speeds start:stop[:step] in m/s, stop included (step "
+                        "default 0.1), or one speed (default 0.1:2.0:0.1)")
     b.add_argument("--gap", default="1:130",
-                   help="initial gaps scanned, start:stop in m (default 1:130)")
+                   help="initial gaps scanned, start:stop[:step] in m; step: the coarse "
+                        "scan's (default 1:130:0.25)")
     b.add_argument("--tol", type=float, default=0.01,
-                   help="largest error of an interval's end, m (default 0.01)")
+                   help="largest error of an interval's end, m, >= 1e-6 (default 0.01)")
     b.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' (default: every cut-in model)")
     b.add_argument("--protocol", default="jrc", help="jrc (default), full or both")
@@ -264,8 +265,9 @@ def _pairs(values: list[str] | None) -> list | str:
     return pairs
 
 
-BOUNDARY_FLAGS = {"pairs": "--pair", "pair": "--pair", "lat_vel": "--lat-vel", "gap": "--gap",
-                  "tol": "--tol", "protocol": "--protocol"}
+BOUNDARY_FLAGS = {"pairs": "--pair", "pair": "--pair", "lat_vel": "--lat-vel",
+                  "gap step": "--gap step", "gap": "--gap", "tol": "--tol",
+                  "protocol": "--protocol"}
 
 
 def cmd_boundary(a: argparse.Namespace) -> int:
@@ -274,13 +276,12 @@ def cmd_boundary(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         pairs = _pairs(a.pair)
-        lat = bd.parse_range(a.lat_vel, "--lat-vel")
-        gap = bd.parse_range(a.gap, "--gap")
-        if len(gap) != 2:
-            raise ValueError(f"--gap must be start:stop (no step); got {a.gap!r}")
+        lat = bd.values(*bd.parse_range(a.lat_vel, "--lat-vel", default_step=0.1))
+        g0, g1, coarse = bd.parse_range(a.gap, "--gap", default_step=bd.COARSE_STEP_M)
+        gap = (g0, g1)
         if a.protocol not in ("jrc", "full", "both"):
             raise ValueError(f"--protocol must be one of jrc, full, both; got {a.protocol!r}")
-        bd.check_args(bd.grid_pairs() if pairs == "grid" else pairs, lat, gap, a.tol)
+        bd.check_args(bd.grid_pairs() if pairs == "grid" else pairs, lat, gap, a.tol, coarse)
         names = api.scenario_models("cut_in", a.models)
         params = _model_params(a, names)
         out = io.check_out_dir(a.out)
@@ -294,8 +295,8 @@ def cmd_boundary(a: argparse.Namespace) -> int:
     n_pairs = 28 if pairs == "grid" else len(pairs)
     _err(f"jaxcutin boundary: {n_pairs} pairs x {len(lat)} lateral speeds, gaps "
          f"{gap[0]:g} to {gap[1]:g} m to {a.tol:g} m, models {', '.join(names)}")
-    df = bd.boundary(pairs, lat, tuple(gap), a.tol, names, a.protocol, params,
-                     progress=_err)
+    df = bd.boundary(pairs, lat, gap, a.tol, names, a.protocol, params, progress=_err,
+                     coarse_step=coarse)
     io.write_csv_atomic(df, out / "boundary.csv")
     dis = bd.disagreement(df)
     io.write_csv_atomic(dis, out / "disagreement.csv")

@@ -311,7 +311,8 @@ def p_le(steps: pd.DataFrame, path: Path, case: dict, t_max: float = 8.0) -> Pat
                        label=f"{model}: crash ({ev['crash_s']:.1f} s)")
     ax.set_yscale("log")
     low = g.loc[g["p_le"] > 0, "p_le"].min()
-    ax.set_ylim(max(min(low / 3, 1e-5), 1e-300), 1.5)  # nothing clipped
+    low = 1e-5 if not np.isfinite(low) else min(low / 3, 1e-5)
+    ax.set_ylim(max(low, 1e-300), 1.5)  # nothing clipped
     ax.set_xlim(0, t_max)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("P(LE)")
@@ -345,7 +346,7 @@ def crash_by_speed(results: dict, path: Path) -> Path:
             for rng, part in g.groupby(g["ego_kmh"] >= 70):  # the two grids, not joined
                 # each model its own dash and marker size: equal curves stay visible
                 ax.plot(part["ego_kmh"], part["crash_pct"], marker=marker,
-                        ms=9 - 1.2 * k, mfc="none" if k % 2 else colour, mew=1.4,
+                        ms=max(3.0, 9 - 1.2 * k), mfc="none" if k % 2 else colour, mew=1.4,
                         ls=dashes[k % len(dashes)], lw=1.6, color=colour,
                         label=model if not rng else None)
         ax.axvline(65, color="grey", lw=0.8, ls=":")

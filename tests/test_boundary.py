@@ -46,9 +46,16 @@ def test_disagreement_areas_by_hand():
                         "lat_vel": v, "crash_from_m": a, "crash_to_m": b}
                        for m, v, a, b in rows])
     d = bd.disagreement(df).iloc[0]
-    # each lateral speed stands for 0.1 m/s: A alone 5 m (at 0.1) + 10 m (at 0.2), B alone 5 m
-    assert d["a_only_area"] == pytest.approx(1.5)
-    assert d["b_only_area"] == pytest.approx(0.5)
+    # each lateral speed stands for half the range 0.1..0.2 (0.05 m/s): A alone 5 m (at 0.1)
+    # + 10 m (at 0.2), B alone 5 m
+    assert d["a_only_area"] == pytest.approx(0.75)
+    assert d["b_only_area"] == pytest.approx(0.25)
+    np.testing.assert_allclose(bd.lat_widths(np.array([0.1, 0.2, 0.4])), [0.05, 0.15, 0.1])
+
+
+def test_duplicate_lines_are_run_once():
+    df = jaxcutin.boundary([(60, 10), (60, 10)], [1.0, 1.0], gap=(1, 30), models=["FSM"])
+    assert len(df) == 1 and df.attrs["lines"] == 1
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -59,8 +66,12 @@ def test_disagreement_areas_by_hand():
     (["--pair", "60/10", "--lat-vel", "0.1:12:0.1"], "--lat-vel must be in [0, 10] m/s"),
     (["--pair", "60/10", "--gap", "50:10"], "--gap: the range '50:10' is inverted"),
     (["--pair", "60/10", "--gap", "10:10"], "--gap must be a range start < stop"),
-    (["--pair", "60/10", "--tol", "0"], "--tol must be > 0 m"),
-    (["--pair", "60/10", "--tol", "-1"], "--tol must be > 0 m"),
+    (["--pair", "60/10", "--tol", "0"], "--tol must be >= 1e-06 m"),
+    (["--pair", "60/10", "--tol", "-1"], "--tol must be >= 1e-06 m"),
+    (["--pair", "60/10", "--tol", "1e-15"], "--tol must be >= 1e-06 m"),
+    (["--pair", "60/10", "--gap", "1:130:0"], "--gap: the step must be > 0"),
+    (["--pair", "60/10", "--gap", "1:130:0.00001"], "--gap step 1e-05 m gives"),
+    (["--pair", "60/10", "--lat-vel", "0:10:0.0001"], "--lat-vel must hold at most 2,000"),
     (["--pair", "60/10", "--protocol", "some"], "--protocol must be one of jrc, full, both"),
 ])
 def test_bad_input_names_the_flag_before_compiling(argv, message, tmp_path, capsys,

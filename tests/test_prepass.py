@@ -8,6 +8,7 @@ from functools import partial
 import jax
 import numpy as np
 import pandas as pd
+import pytest
 
 import jaxcutin
 from jaxcutin import engine
@@ -46,9 +47,10 @@ def test_lateral_track_is_what_the_model_observes_bit_for_bit():
         assert (got.view(np.int64) == want.view(np.int64)).all()
 
 
-def test_shared_prepass_equals_one_per_case():
-    cases = _leaves(_cases())
-    params = dataclasses.replace(DBN.params_cls(), threshold=0.2)
+@pytest.mark.parametrize("slices, dtype", [(0, np.float64), (3, np.float32)])
+def test_shared_prepass_equals_one_per_case(slices, dtype):
+    cases = _leaves(_cases(), dtype)
+    params = dataclasses.replace(DBN.params_cls(), threshold=0.2, slices=slices)
     for protocol_ok in (True, False):
         c = dataclasses.replace(cases, stop_ok=np.full(cases.n, protocol_ok))
         shared = engine.prepare(CUT_IN, DBN, c, params, share=True)()
