@@ -120,6 +120,25 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, help="output folder")
     _params_flags(b)
 
+    m = sub.add_parser("montecarlo", parents=[common],
+                       help="sampled cut-in cases in chunks: crash probabilities with intervals")
+    m.add_argument("--cases", type=int, required=True, help="number of cases to sample (>= 1)")
+    m.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    m.add_argument("--models", default=None,
+                   help="comma-separated model names, or 'all' (default: every cut-in model)")
+    m.add_argument("--out", required=True,
+                   help="output folder: new or empty, or a run's own to resume it")
+    m.add_argument("--chunk", type=int, default=100_000,
+                   help="cases per chunk (default 100,000; memory grows with it, not --cases)")
+    m.add_argument("--distribution", default="uniform",
+                   help="uniform (default: each column uniform in --ranges) or grid (the "
+                        "grids' own cases, uniformly)")
+    m.add_argument("--ranges", default=None,
+                   help="COLUMN=LOW:HIGH,... over the defaults ego_kmh=5:150, "
+                        "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5")
+    m.add_argument("--protocol", default="jrc", help="jrc (default) or full")
+    _params_flags(m)
+
     o = sub.add_parser("one-case", parents=[common],
                        help="one case, with a per-step trace")
     o.add_argument("--scenario", default="cut_in",
@@ -320,6 +339,40 @@ def cmd_boundary(a: argparse.Namespace) -> int:
     return 0
 
 
+MONTECARLO_FLAGS = {"cases": "--cases", "chunk": "--chunk", "distribution": "--distribution",
+                    "ranges": "--ranges", "protocol": "--protocol"}
+
+
+def cmd_montecarlo(a: argparse.Namespace) -> int:
+    from . import montecarlo as mc
+
+    t0 = time.perf_counter()
+    try:
+        ranges = mc.parse_ranges(a.ranges)
+        names = api.scenario_models("cut_in", a.models)
+        params = _model_params(a, names)
+        run_settings = dict(seed=a.seed, models=names, chunk=a.chunk,
+                            distribution=a.distribution, ranges=ranges, protocol=a.protocol,
+                            params=params)
+        run = mc.Run(a.cases, **run_settings)
+        mc.check_out(a.out, run)
+    except (ValueError, TypeError) as e:
+        msg = str(e)
+        for name, flag in MONTECARLO_FLAGS.items():
+            if msg.startswith(name + " ") or msg.startswith(name + ":"):
+                msg = flag + msg[len(name):]
+                break
+        raise UsageError(_flagged(msg)) from None
+    _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
+         f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}")
+    est = mc.montecarlo(a.cases, a.out, progress=_err, **run_settings)
+    with pd.option_context("display.width", 120, "display.float_format", "{:.5f}".format):
+        print(est.to_string(index=False))
+    print(f"wrote {a.out}/estimate.csv (Wilson 95 % intervals), chunks/ and manifest.json "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
 def cmd_reproduce(a: argparse.Namespace) -> int:
     from . import reproduce as rp
 
@@ -465,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_tune(args)
         if args.command == "boundary":
             return cmd_boundary(args)
+        if args.command == "montecarlo":
+            return cmd_montecarlo(args)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")

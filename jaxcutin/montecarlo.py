@@ -1,0 +1,281 @@
+"""Monte Carlo over continuous cut-in cases: sampled, streamed in chunks, resumable.
+
+Chunk ``i`` of a run holds cases ``i * chunk .. (i + 1) * chunk - 1``, drawn from
+``numpy.random.default_rng([seed, i])``: a chunk depends only on the seed, the
+settings and its own index, so chunks can be run in any order, skipped when already
+written, and a resumed run's files equal an uninterrupted run's bit for bit. Every
+chunk runs every model through the engine's compiled scan (the last chunk padded to
+the chunk size, so one program per model), so memory does not grow with the number
+of cases.
+
+Distributions (cut-in): ``uniform`` samples each column uniformly in its range, the
+cut-in speed below the ego's (uniform between its range's low end and the smaller of
+its high end and the ego speed); ``grid`` samples the two grids' own 29,970 cases
+uniformly (with replacement), so its estimate estimates the grids' crash %.
+
+The estimate's interval is Wilson's score interval at 95 % for each model's crash
+probability (binomial: the cases are independent draws).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import __version__, api, io
+from . import models as model_registry
+from .models import params as model_params
+from .scenarios import cut_in
+
+DISTRIBUTIONS = ("uniform", "grid")
+DEFAULT_RANGES = {"ego_kmh": (5.0, 150.0), "cut_in_kmh": (0.0, 150.0),
+                  "long_dist": (0.5, 130.0), "lat_vel": (0.0, 2.5)}
+MAX_CHUNK = 1_000_000
+Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
+
+
+def parse_ranges(text: str | None) -> dict:
+    """``ego_kmh=5:150,lat_vel=0:2.5`` -> ``{column: (low, high)}`` over the defaults."""
+    ranges = dict(DEFAULT_RANGES)
+    if not text:
+        return ranges
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if name not in DEFAULT_RANGES:
+            raise ValueError(f"ranges: unknown column {name!r}; allowed: "
+                             f"{', '.join(DEFAULT_RANGES)}")
+        lo, sep2, hi = value.partition(":")
+        try:
+            ranges[name] = (float(lo), float(hi))
+        except ValueError:
+            raise ValueError(f"ranges: {name} must be LOW:HIGH in numbers; got {value!r}") \
+                from None
+        if not sep or not sep2:
+            raise ValueError(f"ranges: {name} must be LOW:HIGH; got {item!r}")
+    return ranges
+
+
+def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping) -> None:
+    """Raise ``ValueError`` naming the argument and its allowed values."""
+    if not isinstance(cases, (int, np.integer)) or cases < 1:
+        raise ValueError(f"cases must be a whole number >= 1; got {cases!r}")
+    if not isinstance(chunk, (int, np.integer)) or not 1 <= chunk <= MAX_CHUNK:
+        raise ValueError(f"chunk must be a whole number in [1, {MAX_CHUNK:,}]; got {chunk!r}")
+    if distribution not in DISTRIBUTIONS:
+        raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)}; got "
+                         f"{distribution!r}")
+    for name, (lo, hi) in ranges.items():
+        if name not in DEFAULT_RANGES:
+            raise ValueError(f"ranges: unknown column {name!r}")
+        vlo, vhi, lo_in, hi_in = cut_in.RANGES[name]
+        if not (np.isfinite(lo) and np.isfinite(hi)) or hi < lo:
+            raise ValueError(f"ranges: {name}={lo:g}:{hi:g} is inverted or not finite")
+        ok_lo = lo >= vlo if lo_in else lo > vlo
+        ok_hi = hi <= vhi if hi_in else hi < vhi
+        if not (ok_lo and ok_hi):
+            raise ValueError(f"ranges: {name}={lo:g}:{hi:g} is outside the cases' valid "
+                             f"range [{vlo:g}, {vhi:g}] {cut_in.UNITS[name]}")
+    if ranges["ego_kmh"][0] <= ranges["cut_in_kmh"][0]:
+        raise ValueError("ranges: the lowest ego_kmh must be above the lowest cut_in_kmh (the "
+                         "cut-in car is the slower one)")
+
+
+def sample(seed: int, index: int, size: int, distribution: str, ranges: Mapping,
+           grid: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Chunk ``index``'s cases: ``ego_kmh, cut_in_kmh, long_dist, lat_vel``."""
+    rng = np.random.default_rng([int(seed), int(index)])
+    if distribution == "grid":
+        grid = api.case_frame("all") if grid is None else grid
+        pick = rng.integers(0, len(grid), size)
+        return grid.iloc[pick][list(cut_in.CASE_COLUMNS)].reset_index(drop=True)
+    u = rng.random((size, 4))
+    (e0, e1), (c0, c1) = ranges["ego_kmh"], ranges["cut_in_kmh"]
+    (g0, g1), (v0, v1) = ranges["long_dist"], ranges["lat_vel"]
+    ego = e0 + (e1 - e0) * u[:, 0]
+    top = np.minimum(c1, ego)
+    cut = c0 + (top - c0) * u[:, 1]  # u < 1: below the ego's speed
+    return pd.DataFrame({"ego_kmh": ego, "cut_in_kmh": cut, "long_dist": g0 + (g1 - g0) * u[:, 2],
+                         "lat_vel": v0 + (v1 - v0) * u[:, 3]})
+
+
+def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
+    """Wilson's score interval for a binomial proportion."""
+    if cases == 0:
+        return (float("nan"), float("nan"))
+    p = crashes / cases
+    d = 1 + z * z / cases
+    centre = (p + z * z / (2 * cases)) / d
+    half = z * math.sqrt(p * (1 - p) / cases + z * z / (4 * cases * cases)) / d
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+class Run:
+    """A Monte Carlo run's settings, chunks and files (see :func:`montecarlo`)."""
+
+    def __init__(self, cases: int, seed: int = 0, models=None, chunk: int = 100_000,
+                 distribution: str = "uniform", ranges: Mapping | None = None,
+                 protocol: str = "jrc", params: Mapping | None = None,
+                 dtype: str = "float64"):
+        self.ranges = {k: tuple(map(float, v)) for k, v in (ranges or DEFAULT_RANGES).items()}
+        self.ranges = {**DEFAULT_RANGES, **self.ranges}
+        check_args(cases, chunk, distribution, self.ranges)
+        self.models = api.scenario_models("cut_in", models)
+        api.check_protocol(protocol)
+        api.check_dtype(dtype)
+        self.params = api.check_params(self.models, params)
+        self.cases, self.seed, self.chunk = int(cases), int(seed), int(chunk)
+        self.distribution, self.protocol, self.dtype = distribution, protocol, dtype
+        self.n_chunks = -(-self.cases // self.chunk)
+        self._grid = api.case_frame("all") if distribution == "grid" else None
+
+    def settings(self) -> dict:
+        """What fixes the results (the manifest's; a rerun must match it)."""
+        return {"version": __version__, "cases": self.cases, "seed": self.seed,
+                "chunk": self.chunk, "distribution": self.distribution,
+                "ranges": {k: list(v) for k, v in self.ranges.items()},
+                "models": self.models, "protocol": self.protocol, "dtype": self.dtype,
+                "params": {n: model_params.to_dict(p) for n, p in self.params.items()}}
+
+    def chunk_cases(self, index: int) -> pd.DataFrame:
+        size = min(self.chunk, self.cases - index * self.chunk)
+        return sample(self.seed, index, size, self.distribution, self.ranges, self._grid)
+
+    def run_chunk(self, index: int) -> pd.DataFrame:
+        """Every model's results for chunk ``index`` (the sampled case values included)."""
+        frame = self.chunk_cases(index)
+        n = len(frame)
+        padded = frame if n == self.chunk else pd.concat(
+            [frame, frame.iloc[np.zeros(self.chunk - n, dtype=int)]], ignore_index=True)
+        padded = padded.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
+        scn = cut_in.SCENARIO
+        parts = []
+        for name in self.models:
+            execute, extra = api.prepare("cut_in", name, padded, self.params[name],
+                                         self.dtype, self.protocol)
+            out = {k: np.asarray(v)[:n] for k, v in execute().items()}
+            res = scn.result_frame(model_registry.get(name), padded.iloc[:n], extra, out,
+                                   self.protocol)
+            parts.append(res)
+        res = pd.concat(parts, ignore_index=True)
+        res.insert(2, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
+        return res
+
+    def __iter__(self) -> Iterator[pd.DataFrame]:
+        for i in range(self.n_chunks):
+            yield self.run_chunk(i)
+
+
+def iter_chunks(cases: int, **settings) -> Iterator[pd.DataFrame]:
+    """Result chunks of a Monte Carlo run, one frame per chunk, without files."""
+    return iter(Run(cases, **settings))
+
+
+def estimate(counts: Mapping[str, tuple[int, int]]) -> pd.DataFrame:
+    rows = []
+    for model, (n, k) in counts.items():
+        lo, hi = wilson(k, n)
+        rows.append({"model": model, "cases": n, "crashes": k, "crash_prob": k / n,
+                     "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(rows)
+
+
+def _part(out: Path, i: int) -> Path:
+    return out / "chunks" / f"part-{i:05d}.parquet"
+
+
+def _write_parquet(df: pd.DataFrame, path: Path) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    return io.replace_atomic(path, lambda f: pq.write_table(table, f))
+
+
+def _counts(out: Path, run: Run) -> dict:
+    import pyarrow.parquet as pq
+
+    counts = {m: [0, 0] for m in run.models}
+    for i in range(run.n_chunks):
+        t = pq.read_table(_part(out, i), columns=["model", "crash"]).to_pandas()
+        for m, g in t.groupby("model", sort=False):
+            counts[m][0] += len(g)
+            counts[m][1] += int(g["crash"].sum())
+    return {m: tuple(v) for m, v in counts.items()}
+
+
+def check_out(out, run: Run) -> Path:
+    """``out`` for ``run``: new, empty, or holding a run with the very same settings."""
+    out = Path(out)
+    manifest = out / "manifest.json"
+    if manifest.exists():
+        have = json.loads(manifest.read_text())
+        if have.get("settings") != run.settings():
+            diff = [k for k in run.settings() if have.get("settings", {}).get(k)
+                    != run.settings()[k]]
+            raise ValueError(f"--out {str(out)!r} holds a Monte Carlo run with other settings "
+                             f"({', '.join(diff)} differ); nothing was overwritten: choose "
+                             "another --out or rerun with the same settings to resume")
+    elif out.is_dir() and any(out.iterdir()):
+        raise ValueError(f"--out {str(out)!r} is not empty and holds no Monte Carlo run; "
+                         "choose a new or empty folder")
+    return io.check_out_dir(out)
+
+
+def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
+               bar: bool | None = None, **settings) -> pd.DataFrame:
+    """Run (or resume) a Monte Carlo run into ``out``: ``chunks/part-NNNNN.parquet``,
+    ``manifest.json`` after every chunk, ``estimate.csv`` at the end. Returns the
+    estimate (one row per model). ``settings``: those of :class:`Run`."""
+    run = Run(cases, **settings)
+    out = check_out(out, run)
+    done = [i for i in range(run.n_chunks) if _part(out, i).exists()]
+    say = progress or (lambda s: None)
+    if done:
+        say(f"resuming: {len(done)} of {run.n_chunks} chunks already written, skipped")
+    todo = [i for i in range(run.n_chunks) if i not in set(done)]
+    bar = sys.stderr.isatty() if bar is None else bar
+    tq = None
+    if bar and todo:
+        from tqdm import tqdm
+
+        tq = tqdm(total=sum(min(run.chunk, run.cases - i * run.chunk) for i in todo),
+                  unit="cases", unit_scale=True, desc="montecarlo", file=sys.stderr)
+    t0, n_run = time.perf_counter(), 0
+    finished = list(done)
+    for i in todo:
+        res = run.run_chunk(i)
+        _write_parquet(res, _part(out, i))
+        finished.append(i)
+        _write_manifest(out, run, finished)
+        n = len(res) // len(run.models)
+        n_run += n
+        if tq is not None:
+            tq.update(n)
+        else:
+            rate = n_run / (time.perf_counter() - t0)
+            left = sum(min(run.chunk, run.cases - j * run.chunk) for j in todo) - n_run
+            say(f"chunk {i + 1}/{run.n_chunks}: {n:,} cases, {rate:,.0f} cases/s, "
+                f"ETA {left / rate:.0f} s")
+    if tq is not None:
+        tq.close()
+    est = estimate(_counts(out, run))
+    io.write_csv_atomic(est, out / "estimate.csv")
+    _write_manifest(out, run, finished)
+    return est
+
+
+def _write_manifest(out: Path, run: Run, finished: list[int]) -> None:
+    doc = {"settings": run.settings(), "chunks": run.n_chunks,
+           "chunks_done": sorted(finished),
+           "interval": "Wilson score interval, 95 %, per model"}
+    io.replace_atomic(out / "manifest.json",
+                      lambda f: f.write(json.dumps(doc, indent=1, sort_keys=True) + "\n"),
+                      mode="w")

@@ -1,0 +1,148 @@
+"""`jaxcutin montecarlo`: sampled cases in chunks, resumable, with Wilson intervals."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import jaxcutin
+from jaxcutin import cli
+from jaxcutin import montecarlo as mc
+
+
+def test_wilson_interval_by_hand():
+    lo, hi = mc.wilson(10, 100)
+    # (p + z^2/2n) / (1 + z^2/n) +- z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n)
+    z, p, n = mc.Z95, 0.1, 100
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    assert (lo, hi) == pytest.approx((c - h, c + h))
+    assert mc.wilson(0, 50)[0] == pytest.approx(0.0, abs=1e-15) and 0 < mc.wilson(0, 50)[1] < 0.1
+    assert mc.wilson(50, 50)[1] == 1.0
+
+
+def test_samples_are_per_chunk_reproducible_and_in_range():
+    ranges = mc.parse_ranges("ego_kmh=20:100,lat_vel=0.5:1")
+    a = mc.sample(3, 7, 5000, "uniform", ranges)
+    assert a.equals(mc.sample(3, 7, 5000, "uniform", ranges))
+    assert not a.equals(mc.sample(3, 8, 5000, "uniform", ranges))
+    assert (a["cut_in_kmh"] < a["ego_kmh"]).all() and a["ego_kmh"].between(20, 100).all()
+    assert a["lat_vel"].between(0.5, 1).all() and a["long_dist"].between(0.5, 130).all()
+    g = mc.sample(0, 0, 1000, "grid", ranges)
+    grid = jaxcutin.api.case_frame("all")
+    assert len(g.merge(grid, on=list(g.columns))) >= 1000  # every case a grid case
+
+
+def _run(out, cases=1500, chunk=500, **kw):
+    return mc.montecarlo(cases, out, bar=False, models=["RSS"], chunk=chunk, **kw)
+
+
+def _files(out: Path) -> dict:
+    return {p.relative_to(out).as_posix(): p.read_bytes()
+            for p in sorted(out.rglob("*")) if p.is_file() and p.name != "manifest.json"}
+
+
+def test_resume_skips_written_chunks_and_equals_a_clean_run(tmp_path, capsys):
+    clean, resumed = tmp_path / "clean", tmp_path / "resumed"
+    est = _run(clean)
+    assert list(est.columns) == ["model", "cases", "crashes", "crash_prob", "ci_low", "ci_high"]
+    assert est["cases"].iloc[0] == 1500
+    _run(resumed)
+    (resumed / "chunks" / "part-00001.parquet").unlink()  # as if killed during chunk 1
+    (resumed / "estimate.csv").unlink()
+    said = []
+    mc.montecarlo(1500, resumed, progress=said.append, bar=False, models=["RSS"], chunk=500)
+    assert said[0].startswith("resuming: 2 of 3 chunks already written")
+    assert _files(resumed) == _files(clean)
+    manifest = json.loads((resumed / "manifest.json").read_text())
+    assert manifest["chunks_done"] == [0, 1, 2] and manifest["settings"]["seed"] == 0
+    chunk = pd.read_parquet(clean / "chunks" / "part-00002.parquet")
+    assert list(chunk["case"]) == list(range(1000, 1500))
+    assert {"ego_kmh", "cut_in_kmh", "long_dist", "lat_vel", "crash", "ended_early"} <= set(
+        chunk.columns)
+
+
+def test_other_settings_into_the_same_out_are_refused(tmp_path):
+    out = tmp_path / "run"
+    _run(out, cases=600)
+    before = _files(out)
+    with pytest.raises(ValueError, match="other settings .*seed"):
+        _run(out, cases=600, seed=1)
+    assert _files(out) == before
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.txt").write_text("keep")
+    with pytest.raises(ValueError, match="holds no Monte Carlo run"):
+        _run(tmp_path / "other", cases=600)
+
+
+def test_iterator_gives_the_same_chunks(tmp_path):
+    parts = list(mc.iter_chunks(1200, models=["RSS"], chunk=500))
+    assert [len(p) for p in parts] == [500, 500, 200]
+    _run(tmp_path / "r", cases=1200)
+    written = pd.read_parquet(tmp_path / "r" / "chunks" / "part-00002.parquet")
+    pd.testing.assert_frame_equal(parts[2], written)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--cases", "0"], "--cases must be a whole number >= 1"),
+    (["--cases", "10", "--chunk", "0"], "--chunk must be a whole number in [1, 1,000,000]"),
+    (["--cases", "10", "--ranges", "lat_vel=2:1"], "--ranges: lat_vel=2:1 is inverted"),
+    (["--cases", "10", "--ranges", "speed=1:2"], "--ranges: unknown column 'speed'"),
+    (["--cases", "10", "--ranges", "lat_vel=0:20"], "--ranges: lat_vel=0:20 is outside"),
+    (["--cases", "10", "--ranges", "lat_vel=0"], "--ranges: lat_vel must be LOW:HIGH"),
+    (["--cases", "10", "--distribution", "normal"], "--distribution must be one of uniform, grid"),
+    (["--cases", "10", "--models", "FSM", "--out", "/proc/nope"], "cannot be written"),
+])
+def test_bad_input_names_the_flag_before_compiling(argv, message, tmp_path, capsys,
+                                                   monkeypatch):
+    monkeypatch.setattr(jaxcutin.api, "prepare", lambda *a, **k: pytest.fail("compiled"))
+    args = ["montecarlo", *argv]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "out")]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_clean_runs_files(tmp_path):
+    """SIGKILL after some chunks, rerun: it completes, says what it skipped, and its files
+    equal a clean run's bit for bit."""
+    env = {**os.environ, "JAXCUTIN_NO_CACHE": "1"}
+    args = [sys.executable, "-m", "jaxcutin", "montecarlo", "--cases", "12000", "--chunk",
+            "2000", "--models", "RSS,Reg157", "--seed", "5"]
+    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    subprocess.run([*args, "--out", str(clean)], check=True, capture_output=True, env=env)
+    p = subprocess.Popen([*args, "--out", str(killed)], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 120
+    while not (killed / "chunks" / "part-00001.parquet").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not (killed / "estimate.csv").exists()
+    r = subprocess.run([*args, "--out", str(killed)], check=True, capture_output=True,
+                       text=True, env=env)
+    assert "chunks already written, skipped" in r.stderr
+    assert _files(killed) == _files(clean)
+    assert not [q for q in killed.rglob(".*") if q.is_file()]  # no temporary file left
+
+
+@pytest.mark.slow
+def test_grid_distribution_agrees_with_the_grids(tmp_path, grid_results, dbn_grid):
+    est = mc.montecarlo(20_000, tmp_path / "g", bar=False, distribution="grid", seed=1,
+                        chunk=10_000).set_index("model")
+    grid = pd.concat([grid_results, dbn_grid])
+    for model, g in grid.groupby("model"):
+        p = g["crash"].mean()
+        se = math.sqrt(p * (1 - p) / 20_000)
+        assert abs(est.loc[model, "crash_prob"] - p) < 3 * se, model
