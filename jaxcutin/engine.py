@@ -347,6 +347,28 @@ def n_cases(cases) -> int:
     return int(np.shape(jax.tree.leaves(cases)[0])[0])
 
 
+def _mesh():
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(jax.devices()), ("cases",))
+
+
+def shard_cases(tree):
+    """Every leaf's leading (case) axis split over all devices (a named sharding)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(_mesh(), PartitionSpec("cases"))
+    return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), tree)
+
+
+def replicate(tree):
+    """Every leaf on every device."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(_mesh(), PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), tree)
+
+
 def share_tracks(scn, model: SafetyModel, params, cases):
     """``(representatives, index)`` of the distinct pre-pass inputs (host, numpy).
 
@@ -379,7 +401,8 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     params = model.params_cls() if params is None else params
     n = n_cases(cases)
     dtype = np.asarray(cases.freq_hz).dtype
-    n_pad = bucket_cases(n)
+    n_dev = jax.device_count()
+    n_pad = -(-bucket_cases(n) // n_dev) * n_dev  # whole shards
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
     shared, n_shared = None, 0
@@ -389,6 +412,10 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
         first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
         shared = (jax.tree.map(lambda x: x[first], p), jax.tree.map(lambda x: x[first], c),
                   index)
+    if n_dev > 1:  # the case axis split over every device; the shared pre-pass copied
+        p, c = shard_cases(p), shard_cases(c)
+        if shared is not None:
+            shared = (*replicate(shared[:2]), shard_cases(shared[2]))
     static = (scn, model, scn.static(cases), bool(trace))
     key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p))
     fn = _COMPILED.get(key)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import os
 from pathlib import Path
 
 import jax
@@ -158,3 +159,48 @@ def test_figures_and_crash_maps_draw_from_a_small_sweep(tmp_path):
     for p in paths:
         image = mpimg.imread(p)
         assert image.shape[0] > 300 and image[..., :3].std() > 0.05, p
+
+
+@pytest.mark.slow
+def test_two_devices_equal_one_bit_for_bit(tmp_path):
+    """The case axis sharded over 2 host devices (XLA's forced device count, the user's
+    XLA_FLAGS kept): both grids, all five models, both protocols, off-grid cases and a
+    trace, bit for bit what one device gives."""
+    import pickle
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(SHARD_SCRIPT)
+    out = {}
+    for n in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"}
+        r = subprocess.run([sys.executable, str(script), str(tmp_path / f"{n}.pkl")],
+                           env=env, capture_output=True, text=True, check=True)
+        assert r.stderr.strip().splitlines()[-1] == f"devices {n}", r.stderr
+        out[n] = pickle.loads((tmp_path / f"{n}.pkl").read_bytes())
+    for k, a in out[1].items():
+        b = out[2][k]
+        assert list(a.columns) == list(b.columns)
+        for col in a.columns:
+            x, y = a[col].to_numpy(), b[col].to_numpy()
+            if x.dtype.kind == "f":
+                assert (x.view(np.int64) == y.view(np.int64)).all(), (k, col)
+            else:
+                assert (x == y).all(), (k, col)
+
+
+SHARD_SCRIPT = """
+import pickle, sys
+import jax, numpy as np, pandas as pd
+import jaxcutin
+res = {pr: jaxcutin.sweep(models="all", protocol=pr) for pr in ("jrc", "full")}
+rng = np.random.default_rng(4)
+cases = pd.DataFrame({"ego_kmh": rng.uniform(20, 140, 301), "long_dist": rng.uniform(1, 80, 301),
+                      "lat_vel": rng.uniform(0, 3, 301)})
+cases["cut_in_kmh"] = cases["ego_kmh"] * rng.uniform(0.1, 0.9, 301)
+res["off"] = jaxcutin.sweep(models="all", cases=cases)
+res["trace"] = jaxcutin.traces("DBN", cases.iloc[:3])[0]
+pickle.dump(res, open(sys.argv[1], "wb"))
+print("devices", jax.device_count(), file=sys.stderr)
+"""
