@@ -137,6 +137,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="COLUMN=LOW:HIGH,... over the defaults ego_kmh=5:150, "
                         "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5")
     m.add_argument("--protocol", default="jrc", help="jrc (default) or full")
+    m.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="several processes or hosts: jax.distributed's coordinator (process "
+                        "0's address); with --num-processes and --process-id")
+    m.add_argument("--num-processes", type=int, default=1,
+                   help="processes in the run (default 1)")
+    m.add_argument("--process-id", type=int, default=0, help="this process, 0 .. N - 1")
     _params_flags(m)
 
     o = sub.add_parser("one-case", parents=[common],
@@ -356,6 +362,11 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
                             params=params)
         run = mc.Run(a.cases, **run_settings)
         mc.check_out(a.out, run)
+        if a.num_processes < 1 or not 0 <= a.process_id < a.num_processes:
+            raise ValueError(f"--process-id must be in [0, --num-processes - 1] with "
+                             f"--num-processes >= 1; got {a.process_id} of {a.num_processes}")
+        if a.num_processes > 1 and not a.coordinator:
+            raise ValueError("--coordinator HOST:PORT is needed with --num-processes > 1")
     except (ValueError, TypeError) as e:
         msg = str(e)
         for name, flag in MONTECARLO_FLAGS.items():
@@ -365,7 +376,11 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
         raise UsageError(_flagged(msg)) from None
     _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
          f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}")
+    if a.num_processes > 1:
+        mc.start_distributed(a.coordinator, a.num_processes, a.process_id)
     est = mc.montecarlo(a.cases, a.out, progress=_err, **run_settings)
+    if est is None:
+        return 0
     with pd.option_context("display.width", 120, "display.float_format", "{:.5f}".format):
         print(est.to_string(index=False))
     print(f"wrote {a.out}/estimate.csv (Wilson 95 % intervals), chunks/ and manifest.json "

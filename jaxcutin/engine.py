@@ -348,9 +348,11 @@ def n_cases(cases) -> int:
 
 
 def _mesh():
+    """This process's devices (with several processes, each runs its own work: chunks of
+    a Monte Carlo run, :mod:`jaxcutin.montecarlo`)."""
     from jax.sharding import Mesh
 
-    return Mesh(np.array(jax.devices()), ("cases",))
+    return Mesh(np.array(jax.local_devices()), ("cases",))
 
 
 def shard_cases(tree):
@@ -401,7 +403,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     params = model.params_cls() if params is None else params
     n = n_cases(cases)
     dtype = np.asarray(cases.freq_hz).dtype
-    n_dev = jax.device_count()
+    n_dev = jax.local_device_count()
     n_pad = -(-bucket_cases(n) // n_dev) * n_dev  # whole shards
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)

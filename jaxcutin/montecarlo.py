@@ -223,24 +223,48 @@ def check_out(out, run: Run) -> Path:
             raise ValueError(f"--out {str(out)!r} holds a Monte Carlo run with other settings "
                              f"({', '.join(diff)} differ); nothing was overwritten: choose "
                              "another --out or rerun with the same settings to resume")
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and any(not q.name.startswith(".") for q in out.iterdir()):
         raise ValueError(f"--out {str(out)!r} is not empty and holds no Monte Carlo run; "
                          "choose a new or empty folder")
     return io.check_out_dir(out)
 
 
+def processes() -> tuple[int, int]:
+    """``(this process's index, number of processes)``: JAX's, after
+    ``jax.distributed.initialize`` (:func:`start_distributed`); ``(0, 1)`` alone."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+def start_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
+    """Join a run of several processes or hosts through ``jax.distributed`` (its
+    coordinator service: every process gets its index and the count; chunk ``i`` is
+    run by process ``i mod count``)."""
+    import jax
+
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
+
+
 def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
-               bar: bool | None = None, **settings) -> pd.DataFrame:
+               bar: bool | None = None, **settings) -> pd.DataFrame | None:
     """Run (or resume) a Monte Carlo run into ``out``: ``chunks/part-NNNNN.parquet``,
-    ``manifest.json`` after every chunk, ``estimate.csv`` at the end. Returns the
-    estimate (one row per model). ``settings``: those of :class:`Run`."""
+    ``manifest.json``, and ``estimate.csv`` once every chunk is written. Returns the
+    estimate (one row per model), or None where other processes of the run still have
+    chunks to write. ``settings``: those of :class:`Run`. With several processes
+    (:func:`start_distributed`) each runs its share of the chunks into the same ``out``
+    (a folder they all see); the last to finish writes the estimate."""
     run = Run(cases, **settings)
     out = check_out(out, run)
-    done = [i for i in range(run.n_chunks) if _part(out, i).exists()]
+    rank, size = processes()
+    mine = [i for i in range(run.n_chunks) if i % size == rank]
+    _write_manifest(out, run)
+    done = [i for i in mine if _part(out, i).exists()]
     say = progress or (lambda s: None)
     if done:
-        say(f"resuming: {len(done)} of {run.n_chunks} chunks already written, skipped")
-    todo = [i for i in range(run.n_chunks) if i not in set(done)]
+        say(f"resuming: {len(done)} of {len(mine)} chunks already written, skipped")
+    todo = [i for i in mine if i not in set(done)]
     bar = sys.stderr.isatty() if bar is None else bar
     tq = None
     if bar and todo:
@@ -249,12 +273,10 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
         tq = tqdm(total=sum(min(run.chunk, run.cases - i * run.chunk) for i in todo),
                   unit="cases", unit_scale=True, desc="montecarlo", file=sys.stderr)
     t0, n_run = time.perf_counter(), 0
-    finished = list(done)
     for i in todo:
         res = run.run_chunk(i)
         _write_parquet(res, _part(out, i))
-        finished.append(i)
-        _write_manifest(out, run, finished)
+        _write_manifest(out, run)
         n = len(res) // len(run.models)
         n_run += n
         if tq is not None:
@@ -266,15 +288,20 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
                 f"ETA {left / rate:.0f} s")
     if tq is not None:
         tq.close()
+    if not all(_part(out, i).exists() for i in range(run.n_chunks)):
+        say(f"process {rank} of {size}: its chunks are written; the estimate comes with the "
+            "last process to finish (or a rerun)")
+        return None
     est = estimate(_counts(out, run))
     io.write_csv_atomic(est, out / "estimate.csv")
-    _write_manifest(out, run, finished)
+    _write_manifest(out, run)
     return est
 
 
-def _write_manifest(out: Path, run: Run, finished: list[int]) -> None:
-    doc = {"settings": run.settings(), "chunks": run.n_chunks,
-           "chunks_done": sorted(finished),
+def _write_manifest(out: Path, run: Run) -> None:
+    """The settings and the chunks on disk now (every process may write it: atomic)."""
+    done = [i for i in range(run.n_chunks) if _part(out, i).exists()]
+    doc = {"settings": run.settings(), "chunks": run.n_chunks, "chunks_done": done,
            "interval": "Wilson score interval, 95 %, per model"}
     io.replace_atomic(out / "manifest.json",
                       lambda f: f.write(json.dumps(doc, indent=1, sort_keys=True) + "\n"),

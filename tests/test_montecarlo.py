@@ -146,3 +146,28 @@ def test_grid_distribution_agrees_with_the_grids(tmp_path, grid_results, dbn_gri
         p = g["crash"].mean()
         se = math.sqrt(p * (1 - p) / 20_000)
         assert abs(est.loc[model, "crash_prob"] - p) < 3 * se, model
+
+
+@pytest.mark.slow
+def test_two_processes_through_jax_distributed_equal_one(tmp_path):
+    """Two local processes joined by jax.distributed split the chunks (i mod 2); their
+    files together equal one process's run, bit for bit."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "JAXCUTIN_NO_CACHE": "1"}
+    args = [sys.executable, "-m", "jaxcutin", "montecarlo", "--cases", "9000", "--chunk",
+            "2000", "--models", "RSS,Reg157", "--seed", "3"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    subprocess.run([*args, "--out", str(one)], check=True, capture_output=True, env=env)
+    dist = ["--coordinator", f"localhost:{port}", "--num-processes", "2"]
+    procs = [subprocess.Popen([*args, "--out", str(two), *dist, "--process-id", str(i)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=env) for i in (0, 1)]
+    logs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), logs
+    assert _files(two) == _files(one)
+    assert sorted(json.loads((two / "manifest.json").read_text())["chunks_done"]) == [0, 1, 2,
+                                                                                      3, 4]
