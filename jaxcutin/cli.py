@@ -123,6 +123,8 @@ def _parser() -> argparse.ArgumentParser:
     m = sub.add_parser("montecarlo", parents=[common],
                        help="sampled cut-in cases in chunks: crash probabilities with intervals")
     m.add_argument("--cases", type=int, required=True, help="number of cases to sample (>= 1)")
+    m.add_argument("--scenario", default="cut_in",
+                   help=f"{', '.join(scenarios.REGISTRY)} (default cut_in)")
     m.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     m.add_argument("--models", default=None,
                    help="comma-separated model names, or 'all' (default: every cut-in model)")
@@ -134,8 +136,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="uniform (default: each column uniform in --ranges) or grid (the "
                         "grids' own cases, uniformly)")
     m.add_argument("--ranges", default=None,
-                   help="COLUMN=LOW:HIGH,... over the defaults ego_kmh=5:150, "
-                        "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5")
+                   help="COLUMN=LOW:HIGH,... over the defaults; cut_in: ego_kmh=5:150, "
+                        "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5; "
+                        "a lane scenario: its columns' valid ranges")
     m.add_argument("--protocol", default="jrc", help="jrc (default) or full")
     m.add_argument("--coordinator", metavar="HOST:PORT",
                    help="several processes or hosts: jax.distributed's coordinator (process "
@@ -354,10 +357,11 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        ranges = mc.parse_ranges(a.ranges)
-        names = api.scenario_models("cut_in", a.models)
+        api.check_scenario(a.scenario)
+        ranges = mc.parse_ranges(a.ranges, a.scenario)
+        names = api.scenario_models(a.scenario, a.models)
         params = _model_params(a, names)
-        run_settings = dict(seed=a.seed, models=names, chunk=a.chunk,
+        run_settings = dict(scenario=a.scenario, seed=a.seed, models=names, chunk=a.chunk,
                             distribution=a.distribution, ranges=ranges, protocol=a.protocol,
                             params=params)
         run = mc.Run(a.cases, **run_settings)

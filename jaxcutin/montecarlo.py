@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import __version__, api, io
+from . import __version__, api, io, scenarios
 from . import models as model_registry
 from .models import params as model_params
 from .scenarios import cut_in
@@ -41,17 +41,27 @@ MAX_CHUNK = 1_000_000
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
 
-def parse_ranges(text: str | None) -> dict:
+def default_ranges(scenario: str = "cut_in") -> dict:
+    """The sampled ranges when none are given: cut-in's above, a lane scenario's valid
+    ranges."""
+    if scenario == "cut_in":
+        return dict(DEFAULT_RANGES)
+    # a bound the cases may not take is stepped over by one float (samples lie in [lo, hi))
+    return {k: (float(np.nextafter(v[0], v[1])) if not v[2] else float(v[0]), float(v[1]))
+            for k, v in scenarios.get(scenario).ranges.items()}
+
+
+def parse_ranges(text: str | None, scenario: str = "cut_in") -> dict:
     """``ego_kmh=5:150,lat_vel=0:2.5`` -> ``{column: (low, high)}`` over the defaults."""
-    ranges = dict(DEFAULT_RANGES)
+    ranges = default_ranges(scenario)
     if not text:
         return ranges
     for item in text.split(","):
         name, sep, value = item.partition("=")
         name = name.strip()
-        if name not in DEFAULT_RANGES:
+        if name not in ranges:
             raise ValueError(f"ranges: unknown column {name!r}; allowed: "
-                             f"{', '.join(DEFAULT_RANGES)}")
+                             f"{', '.join(ranges)}")
         lo, sep2, hi = value.partition(":")
         try:
             ranges[name] = (float(lo), float(hi))
@@ -63,8 +73,10 @@ def parse_ranges(text: str | None) -> dict:
     return ranges
 
 
-def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping) -> None:
+def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping,
+               scenario: str = "cut_in") -> None:
     """Raise ``ValueError`` naming the argument and its allowed values."""
+    scn = scenarios.get(scenario)
     if not isinstance(cases, (int, np.integer)) or cases < 1:
         raise ValueError(f"cases must be a whole number >= 1; got {cases!r}")
     if not isinstance(chunk, (int, np.integer)) or not 1 <= chunk <= MAX_CHUNK:
@@ -73,29 +85,36 @@ def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping) -> No
         raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)}; got "
                          f"{distribution!r}")
     for name, (lo, hi) in ranges.items():
-        if name not in DEFAULT_RANGES:
+        if name not in scn.case_columns:
             raise ValueError(f"ranges: unknown column {name!r}")
-        vlo, vhi, lo_in, hi_in = cut_in.RANGES[name]
+        vlo, vhi, lo_in, hi_in = scn.ranges[name]
         if not (np.isfinite(lo) and np.isfinite(hi)) or hi < lo:
             raise ValueError(f"ranges: {name}={lo:g}:{hi:g} is inverted or not finite")
         ok_lo = lo >= vlo if lo_in else lo > vlo
-        ok_hi = hi <= vhi if hi_in else hi < vhi
+        ok_hi = hi <= vhi  # samples lie below hi, so an excluded upper bound is never taken
         if not (ok_lo and ok_hi):
             raise ValueError(f"ranges: {name}={lo:g}:{hi:g} is outside the cases' valid "
-                             f"range [{vlo:g}, {vhi:g}] {cut_in.UNITS[name]}")
-    if ranges["ego_kmh"][0] <= ranges["cut_in_kmh"][0]:
+                             f"range [{vlo:g}, {vhi:g}] {scn.units.get(name, '')}".rstrip())
+    if scenario == "cut_in" and ranges["ego_kmh"][0] <= ranges["cut_in_kmh"][0]:
         raise ValueError("ranges: the lowest ego_kmh must be above the lowest cut_in_kmh (the "
                          "cut-in car is the slower one)")
 
 
 def sample(seed: int, index: int, size: int, distribution: str, ranges: Mapping,
-           grid: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Chunk ``index``'s cases: ``ego_kmh, cut_in_kmh, long_dist, lat_vel``."""
+           grid: pd.DataFrame | None = None, scenario: str = "cut_in") -> pd.DataFrame:
+    """Chunk ``index``'s cases (the scenario's case columns; cut-in: ``ego_kmh,
+    cut_in_kmh, long_dist, lat_vel``)."""
     rng = np.random.default_rng([int(seed), int(index)])
+    scn = scenarios.get(scenario)
+    columns = list(scn.case_columns)
     if distribution == "grid":
-        grid = api.case_frame("all") if grid is None else grid
+        grid = scn.case_frame("all") if grid is None else grid
         pick = rng.integers(0, len(grid), size)
-        return grid.iloc[pick][list(cut_in.CASE_COLUMNS)].reset_index(drop=True)
+        return grid.iloc[pick][columns].reset_index(drop=True)
+    if scenario != "cut_in":
+        u = rng.random((size, len(columns)))
+        return pd.DataFrame({c: ranges[c][0] + (ranges[c][1] - ranges[c][0]) * u[:, j]
+                             for j, c in enumerate(columns)})
     u = rng.random((size, 4))
     (e0, e1), (c0, c1) = ranges["ego_kmh"], ranges["cut_in_kmh"]
     (g0, g1), (v0, v1) = ranges["long_dist"], ranges["lat_vel"]
@@ -123,22 +142,25 @@ class Run:
     def __init__(self, cases: int, seed: int = 0, models=None, chunk: int = 100_000,
                  distribution: str = "uniform", ranges: Mapping | None = None,
                  protocol: str = "jrc", params: Mapping | None = None,
-                 dtype: str = "float64"):
-        self.ranges = {k: tuple(map(float, v)) for k, v in (ranges or DEFAULT_RANGES).items()}
-        self.ranges = {**DEFAULT_RANGES, **self.ranges}
-        check_args(cases, chunk, distribution, self.ranges)
-        self.models = api.scenario_models("cut_in", models)
-        api.check_protocol(protocol)
+                 dtype: str = "float64", scenario: str = "cut_in"):
+        self.scn = api.check_scenario(scenario)
+        self.scenario = scenario
+        given = {k: tuple(map(float, v)) for k, v in (ranges or {}).items()}
+        self.ranges = {**default_ranges(scenario), **given}
+        check_args(cases, chunk, distribution, self.ranges, scenario)
+        self.models = api.scenario_models(scenario, models)
+        api.check_protocol(protocol, scenario)
         api.check_dtype(dtype)
         self.params = api.check_params(self.models, params)
         self.cases, self.seed, self.chunk = int(cases), int(seed), int(chunk)
         self.distribution, self.protocol, self.dtype = distribution, protocol, dtype
         self.n_chunks = -(-self.cases // self.chunk)
-        self._grid = api.case_frame("all") if distribution == "grid" else None
+        self._grid = self.scn.case_frame("all") if distribution == "grid" else None
 
     def settings(self) -> dict:
         """What fixes the results (the manifest's; a rerun must match it)."""
-        return {"version": __version__, "cases": self.cases, "seed": self.seed,
+        return {"version": __version__, "scenario": self.scenario, "cases": self.cases,
+                "seed": self.seed,
                 "chunk": self.chunk, "distribution": self.distribution,
                 "ranges": {k: list(v) for k, v in self.ranges.items()},
                 "models": self.models, "protocol": self.protocol, "dtype": self.dtype,
@@ -146,7 +168,8 @@ class Run:
 
     def chunk_cases(self, index: int) -> pd.DataFrame:
         size = min(self.chunk, self.cases - index * self.chunk)
-        return sample(self.seed, index, size, self.distribution, self.ranges, self._grid)
+        return sample(self.seed, index, size, self.distribution, self.ranges, self._grid,
+                      self.scenario)
 
     def run_chunk(self, index: int) -> pd.DataFrame:
         """Every model's results for chunk ``index`` (the sampled case values included)."""
@@ -154,18 +177,19 @@ class Run:
         n = len(frame)
         padded = frame if n == self.chunk else pd.concat(
             [frame, frame.iloc[np.zeros(self.chunk - n, dtype=int)]], ignore_index=True)
-        padded = padded.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
-        scn = cut_in.SCENARIO
+        if self.scenario == "cut_in":
+            padded = padded.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
+        scn = self.scn
         parts = []
         for name in self.models:
-            execute, extra = api.prepare("cut_in", name, padded, self.params[name],
+            execute, extra = api.prepare(self.scenario, name, padded, self.params[name],
                                          self.dtype, self.protocol)
             out = {k: np.asarray(v)[:n] for k, v in execute().items()}
             res = scn.result_frame(model_registry.get(name), padded.iloc[:n], extra, out,
                                    self.protocol)
             parts.append(res)
         res = pd.concat(parts, ignore_index=True)
-        res.insert(2, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
+        res.insert(1, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
         return res
 
     def __iter__(self) -> Iterator[pd.DataFrame]:

@@ -171,3 +171,18 @@ def test_two_processes_through_jax_distributed_equal_one(tmp_path):
     assert _files(two) == _files(one)
     assert sorted(json.loads((two / "manifest.json").read_text())["chunks_done"]) == [0, 1, 2,
                                                                                       3, 4]
+
+
+def test_lane_scenarios_sample_their_own_columns(tmp_path):
+    ranges = mc.parse_ranges("velocity=30:90", "car_following")
+    s = mc.sample(0, 0, 2000, "uniform", ranges, scenario="car_following")
+    assert list(s.columns) == ["max_deceleration", "velocity"]
+    assert s["velocity"].between(30, 90).all() and (s["max_deceleration"] > 0).all()
+    est = mc.montecarlo(6000, tmp_path / "cf", bar=False, scenario="car_following",
+                        distribution="grid", chunk=3000).set_index("model")
+    grid = jaxcutin.sweep(scenario="car_following")
+    for model, g in grid.groupby("model"):
+        p = g["crash"].mean()
+        assert abs(est.loc[model, "crash_prob"] - p) <= 3 * math.sqrt(p * (1 - p) / 6000), model
+    with pytest.raises(ValueError, match="unknown column 'ego_kmh'"):
+        mc.parse_ranges("ego_kmh=1:2", "cut_out")
