@@ -88,15 +88,16 @@ def _with_protocol(cases, protocol: str):
 
 
 def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="float64",
-            protocol: str = "jrc", trace: bool = False):
+            protocol: str = "jrc", trace: bool = False, min_cases: int = 0):
     """``(execute, extra)``: the compiled scan of ``model`` over ``frame``'s cases (call
     ``execute()`` for the outcome dict, and rows with ``trace``) and the scenario's extra
-    result columns."""
+    result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`."""
     scn = scenarios.get(scenario)
     m = model_registry.get(model)
     params = m.params_cls() if params is None else params
     cases, extra = scn.make_cases(frame, m, params, check_dtype(dtype))
-    execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace)
+    execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace,
+                             min_cases=min_cases)
     return execute, extra
 
 

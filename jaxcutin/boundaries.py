@@ -117,17 +117,12 @@ def values(start: float, stop: float, step: float) -> np.ndarray:
 
 
 def _outcomes(model: str, frame: pd.DataFrame, params, protocol: str, dtype: str,
-              size: int | None = None) -> dict:
-    """Crash and type of each case; padded to ``size`` cases (repeating the first), so
-    that batches of different sizes run one compiled program."""
-    n = len(frame)
-    if size is not None and size > n:
-        frame = pd.concat([frame, frame.iloc[np.zeros(size - n, dtype=int)]],
-                          ignore_index=True)
-    execute, _ = api.prepare("cut_in", model, frame, params, dtype, protocol)
+              size: int = 0) -> dict:
+    """Crash and type of each case; run padded to ``size`` cases, so that batches of
+    different sizes share one compiled program."""
+    execute, _ = api.prepare("cut_in", model, frame, params, dtype, protocol, min_cases=size)
     out = execute()
-    return {"crash": np.asarray(out["crash"])[:n],
-            "crash_type": np.asarray(out["crash_type"])[:n]}
+    return {"crash": np.asarray(out["crash"]), "crash_type": np.asarray(out["crash_type"])}
 
 
 def _batch(n: int) -> int:

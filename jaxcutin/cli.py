@@ -28,11 +28,17 @@ FLAGS = {"scenario": "--scenario", "speed_range": "--range", "dtype": "--dtype",
          "learning rate": "--lr"}
 
 
-def _flagged(msg: str, models_flag: str = "--models", cases: str | None = None) -> str:
+def _flagged(msg: str, models_flag: str = "--models", cases: str | None = None,
+             flags: dict | None = None) -> str:
     """An API error as the user's command line says it: the flag's name, and for a
-    ``--cases`` file the line (the header is line 1) instead of the frame's row."""
+    ``--cases`` file the line (the header is line 1) instead of the frame's row.
+    ``flags``: a command's own ``{argument: flag}``, for messages that start with the
+    argument's name (then a space or a colon)."""
+    own = next((n for n in (flags or {}) if msg.startswith((n + " ", n + ":"))), None)
+    if own is not None:
+        msg = flags[own] + msg[len(own):]
     for name, flag in FLAGS.items():
-        if msg.startswith(f"{name} must be"):
+        if own is None and msg.startswith(f"{name} must be"):
             msg = flag + msg[len(name):]
             break
     if msg.startswith("unknown model"):
@@ -314,12 +320,7 @@ def cmd_boundary(a: argparse.Namespace) -> int:
         params = _model_params(a, names)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
-        msg = str(e)
-        for name, flag in BOUNDARY_FLAGS.items():
-            if msg.startswith(name + " "):
-                msg = flag + msg[len(name):]
-                break
-        raise UsageError(_flagged(msg)) from None
+        raise UsageError(_flagged(str(e), flags=BOUNDARY_FLAGS)) from None
     n_pairs = 28 if pairs == "grid" else len(pairs)
     _err(f"jaxcutin boundary: {n_pairs} pairs x {len(lat)} lateral speeds, gaps "
          f"{gap[0]:g} to {gap[1]:g} m to {a.tol:g} m, models {', '.join(names)}")
@@ -372,12 +373,7 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
         if a.num_processes > 1 and not a.coordinator:
             raise ValueError("--coordinator HOST:PORT is needed with --num-processes > 1")
     except (ValueError, TypeError) as e:
-        msg = str(e)
-        for name, flag in MONTECARLO_FLAGS.items():
-            if msg.startswith(name + " ") or msg.startswith(name + ":"):
-                msg = flag + msg[len(name):]
-                break
-        raise UsageError(_flagged(msg)) from None
+        raise UsageError(_flagged(str(e), flags=MONTECARLO_FLAGS)) from None
     _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
          f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}")
     if a.num_processes > 1:

@@ -389,14 +389,16 @@ def share_tracks(scn, model: SafetyModel, params, cases):
 
 
 def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
-            share: bool = True):
+            share: bool = True, min_cases: int = 0):
     """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
 
     Parameters are broadcast to per-case arrays, small batches are padded to a bucket
     (:func:`bucket_cases`), and the compiled program is cached by the scenario, the
     model, the scenario's static configuration, the batch bucket, the dtype and the
     parameter structure. A model's pre-pass runs once per distinct track
-    (:func:`share_tracks`; ``share=False``: once per case). The function returns the
+    (:func:`share_tracks`; ``share=False``: once per case). ``min_cases``: pad to at
+    least that many cases, so that batches of several sizes share one compiled program
+    (a Monte Carlo run's last chunk, bisection steps). The function returns the
     outcome arrays (a dict of ``(n,)``) for the real cases only, and with ``trace``
     also the rows (a dict of ``(n, steps)``).
     """
@@ -404,7 +406,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     n = n_cases(cases)
     dtype = np.asarray(cases.freq_hz).dtype
     n_dev = jax.local_device_count()
-    n_pad = -(-bucket_cases(n) // n_dev) * n_dev  # whole shards
+    n_pad = -(-bucket_cases(max(n, min_cases)) // n_dev) * n_dev  # whole shards
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
     shared, n_shared = None, 0

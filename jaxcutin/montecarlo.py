@@ -175,19 +175,16 @@ class Run:
         """Every model's results for chunk ``index`` (the sampled case values included)."""
         frame = self.chunk_cases(index)
         n = len(frame)
-        padded = frame if n == self.chunk else pd.concat(
-            [frame, frame.iloc[np.zeros(self.chunk - n, dtype=int)]], ignore_index=True)
         if self.scenario == "cut_in":
-            padded = padded.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
-        scn = self.scn
+            frame = frame.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
         parts = []
         for name in self.models:
-            execute, extra = api.prepare(self.scenario, name, padded, self.params[name],
-                                         self.dtype, self.protocol)
-            out = {k: np.asarray(v)[:n] for k, v in execute().items()}
-            res = scn.result_frame(model_registry.get(name), padded.iloc[:n], extra, out,
-                                   self.protocol)
-            parts.append(res)
+            # every chunk as large as the first: one compiled program per model
+            execute, extra = api.prepare(self.scenario, name, frame, self.params[name],
+                                         self.dtype, self.protocol, min_cases=self.chunk)
+            out = {k: np.asarray(v) for k, v in execute().items()}
+            parts.append(self.scn.result_frame(model_registry.get(name), frame, extra, out,
+                                               self.protocol))
         res = pd.concat(parts, ignore_index=True)
         res.insert(1, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
         return res
