@@ -10,14 +10,17 @@ compiled scan per model, and turns the outcome arrays back into a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from collections.abc import Callable, Iterable, Mapping
 
+import jax
 import numpy as np
 import pandas as pd
 
-from . import engine, scenarios
+from . import engine, scenarios, stats
 from . import models as model_registry
+from . import perception as percep
 from .models import params as model_params
 from .scenarios import cut_in
 
@@ -88,17 +91,46 @@ def _with_protocol(cases, protocol: str):
 
 
 def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="float64",
-            protocol: str = "jrc", trace: bool = False, min_cases: int = 0):
+            protocol: str = "jrc", trace: bool = False, min_cases: int = 0,
+            perception: percep.Perception | None = None, seed: int = 0, draw: int = 0):
     """``(execute, extra)``: the compiled scan of ``model`` over ``frame``'s cases (call
     ``execute()`` for the outcome dict, and rows with ``trace``) and the scenario's extra
-    result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`."""
+    result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`. ``perception``:
+    the model reads the other vehicle through it, in draw ``draw`` of ``seed``
+    (:mod:`jaxcutin.perception`; None or all zero: the exact state)."""
     scn = scenarios.get(scenario)
     m = model_registry.get(model)
     params = m.params_cls() if params is None else params
     cases, extra = scn.make_cases(frame, m, params, check_dtype(dtype))
+    seen = None
+    if perception is not None and (perception.active or trace):  # traces: its columns
+        values = frame[list(scn.case_columns)].to_numpy(np.float64)
+        # the models of a draw share its sample where their cases agree (cut-in: always;
+        # the lane scenarios start each model at its own gap)
+        leaves = hashlib.sha1(b"".join(np.ascontiguousarray(x).tobytes()
+                                       for x in jax.tree.leaves(cases))).hexdigest()
+        seen = percep.sample_cached(
+            lambda: engine.perceive(scn, cases, perception, seed, draw, values),
+            perception, values, seed, draw, scenario, leaves)
     execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace,
-                             min_cases=min_cases)
+                             min_cases=min_cases, perception=seen)
     return execute, extra
+
+
+def check_perception(perception, draws: int = 1, seed: int = 0, flags: dict | None = None):
+    """``(Perception or None, draws, seed)`` checked; a mapping of Perception's fields is
+    accepted for ``perception``. ``flags`` names the user's flags in errors."""
+    flags = flags or {}
+    draws = percep.check_draws(draws, flags.get("draws", "draws"))
+    seed = percep.check_seed(seed, flags.get("seed", "seed"))
+    if isinstance(perception, Mapping):
+        perception = percep.Perception(**perception)
+    if perception is not None:
+        percep.check(perception, flags)
+    elif draws > 1:
+        raise ValueError(f"{flags.get('draws', 'draws')} > 1 needs perception noise or "
+                         "latency: without them every draw is the same")
+    return perception, draws, seed
 
 
 def sweep(
@@ -110,8 +142,11 @@ def sweep(
     dtype: str = "float64",
     progress: Callable[[str], None] | None = None,
     protocol: str = "jrc",
+    perception: percep.Perception | Mapping | None = None,
+    draws: int = 1,
+    seed: int = 0,
 ) -> pd.DataFrame:
-    """Run every case with every model; one row per (model, case).
+    """Run every case with every model; one row per (model, case) (and draw).
 
     Parameters
     ----------
@@ -129,51 +164,90 @@ def sweep(
     progress: called with one line per model (for example ``print``).
     protocol: cut-in only: ``"jrc"`` (default) ends cases as JRC-FSM does, CC_human_driver's
         early stop included; ``"full"`` ends no case before its horizon.
+    perception: :class:`jaxcutin.perception.Perception` (or a mapping of its fields): every
+        model reads the other vehicle noised and delayed; results gain ``draw``, the
+        settings' columns and the models' own outcome columns (the DBN's ``le_restarts``).
+        All zero: the exact state, today's results.
+    draws: with ``perception``, run every case this many times (paired: draw ``d`` of a
+        case is the same perceived trajectory for every model).
+    seed: the perception noise's seed (an integer in [0, 2**63)).
 
     Returns a frame with the scenario's ``result_columns``; ``df.attrs["timing"]`` holds
-    each model's compile and run seconds.
+    each model's compile and run seconds (summed over draws).
     """
     scn = scenarios.get(scenario)
     names = scenario_models(scenario, models)
     check_dtype(dtype)
     check_protocol(protocol, scenario)
     all_params = check_params(names, params)
+    perception, draws, seed = check_perception(perception, draws, seed)
     frame = scn.case_frame(speed_range, cases)
 
-    parts, timing = [], {}
-    for name in names:
-        t0 = time.perf_counter()
-        execute, extra = prepare(scenario, name, frame, all_params[name], dtype, protocol)
-        t1 = time.perf_counter()
-        out = execute()
-        out["crash"].block_until_ready()
-        t2 = time.perf_counter()
-        timing[name] = {"compile_s": t1 - t0, "run_s": t2 - t1}
-        if progress:
-            progress(
-                f"{name}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases in {t2 - t1:.2f} s"
-            )
-        parts.append(scn.result_frame(model_registry.get(name), frame, extra, out, protocol))
+    parts, timing = [], {n: {"compile_s": 0.0, "run_s": 0.0} for n in names}
+    for draw in range(draws):
+        for name in names:
+            t0 = time.perf_counter()
+            execute, extra = prepare(scenario, name, frame, all_params[name], dtype, protocol,
+                                     perception=perception, seed=seed, draw=draw)
+            t1 = time.perf_counter()
+            out = execute()
+            out["crash"].block_until_ready()
+            t2 = time.perf_counter()
+            timing[name]["compile_s"] += t1 - t0
+            timing[name]["run_s"] += t2 - t1
+            if progress:
+                at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
+                progress(f"{name}{at}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases "
+                         f"in {t2 - t1:.2f} s")
+            model = model_registry.get(name)
+            res = scn.result_frame(model, frame, extra, out, protocol)
+            if perception is not None:
+                res = with_perception_columns(res, model, out, perception, seed, draw)
+            parts.append(res)
     result = pd.concat(parts, ignore_index=True)
     result.attrs["timing"] = timing
     result.attrs["scenario"] = scenario
     return result
 
 
+def with_perception_columns(res: pd.DataFrame, model, out: Mapping, perception, seed: int,
+                            draw: int) -> pd.DataFrame:
+    """A perception run's result columns: the model's own outcomes (the DBN's
+    ``le_restarts``), then ``draw``, ``seed`` and the settings."""
+    res = res.copy()
+    if model.outcome is not None:
+        for k in model.outcome(model.init(model.params_cls())):
+            res[k] = np.asarray(out[k])
+    res["draw"] = draw
+    res["seed"] = seed
+    for k, v in perception.columns().items():
+        res[k] = v
+    return res
+
+
 def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
-           protocol: str = "jrc", scenario: str = "cut_in") -> tuple[pd.DataFrame, pd.DataFrame]:
+           protocol: str = "jrc", scenario: str = "cut_in",
+           perception: percep.Perception | Mapping | None = None, seed: int = 0,
+           draw: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Per-step traces of chosen cases (one batched scan) and their outcomes.
 
     Returns ``(steps, outcomes)``: ``steps`` has one row per case and loop step, with a
     ``case`` column (the row of ``cases``); ``outcomes`` is what :func:`sweep` gives
     for the same cases. Memory grows with cases x steps, so keep ``cases`` small.
+    With ``perception`` (draw ``draw`` of ``seed``) the steps gain the perceived
+    ``perceived_cut_x_m, perceived_cut_y_m, perceived_cut_vx_mps, perceived_cut_vy_mps``
+    and ``latency_steps`` beside the true columns.
     """
     scn = scenarios.get(scenario)
     scenario_models(scenario, [model])
     check_protocol(protocol, scenario)
     params = check_params([model], {model: params} if params is not None else None)[model]
+    perception, _, seed = check_perception(perception, 1, seed)
+    if isinstance(draw, bool) or not isinstance(draw, (int, np.integer)) or not 0 <= draw < 100_000:
+        raise ValueError(f"draw must be an integer in [0, 100000); got {draw!r}")
     frame = scn.case_frame(cases=cases)
-    execute, extra = prepare(scenario, model, frame, params, dtype, protocol, trace=True)
+    execute, extra = prepare(scenario, model, frame, params, dtype, protocol, trace=True,
+                             perception=perception, seed=seed, draw=int(draw))
     out, rows = execute()
     rows = {k: np.asarray(v) for k, v in rows.items()}
     n, n_steps = rows["active"].shape
@@ -182,8 +256,12 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
         "case": np.repeat(np.arange(n), n_steps), "step": steps,
         "time_s": steps / cut_in.FREQ_HZ, **{k: v.reshape(-1) for k, v in rows.items()},
     })
-    outcomes = scn.result_frame(model_registry.get(model), frame, extra, out, protocol)
-    return scn.trace_frame(df), outcomes
+    m = model_registry.get(model)
+    outcomes = scn.result_frame(m, frame, extra, out, protocol)
+    steps = scn.trace_frame(df)
+    if perception is not None:
+        outcomes = with_perception_columns(outcomes, m, out, perception, seed, int(draw))
+    return steps, outcomes
 
 
 def trace(
@@ -195,11 +273,16 @@ def trace(
     params=None,
     dtype: str = "float64",
     protocol: str = "jrc",
+    perception: percep.Perception | Mapping | None = None,
+    seed: int = 0,
+    draw: int = 0,
 ) -> tuple[pd.DataFrame, dict]:
-    """Per-step trace of one cut-in case and its outcome (the same numbers a sweep gives)."""
+    """Per-step trace of one cut-in case and its outcome (the same numbers a sweep gives;
+    with ``perception``, draw ``draw`` of ``seed``: see :func:`traces`)."""
     case = pd.DataFrame({"ego_kmh": [ego_kmh], "cut_in_kmh": [cut_in_kmh],
                          "long_dist": [long_dist], "lat_vel": [lat_vel]})
-    df, outcomes = traces(model, case, params, dtype, protocol)
+    df, outcomes = traces(model, case, params, dtype, protocol, perception=perception,
+                          seed=seed, draw=draw)
     return df.drop(columns="case"), outcomes.iloc[0].to_dict()
 
 
@@ -228,8 +311,19 @@ def crash_table(results: pd.DataFrame) -> pd.DataFrame:
 def summary(results: pd.DataFrame, scenario: str | None = None) -> pd.DataFrame:
     """The scenario's summary of a sweep (cut-in: per model, protocol, range, ego and
     cut-in speed: cases, crashes, crash %, mean minTTC of the non-crashes; lane
-    scenarios: per model and velocity). ``scenario`` defaults to the sweep's own."""
-    return scenarios.get(scenario or results.attrs.get("scenario", "cut_in")).summary(results)
+    scenarios: per model and velocity). ``scenario`` defaults to the sweep's own.
+
+    A perception run's draws are pooled (``cases`` counts case-draws) and each crash %
+    gains its 95 % Wilson score interval, ``crash_pct_low`` and ``crash_pct_high``
+    (Wilson treats the case-draws as independent: for a fixed grid, where only the
+    draws are random, that is conservative), and ``draws``."""
+    out = scenarios.get(scenario or results.attrs.get("scenario", "cut_in")).summary(results)
+    if "draw" in results.columns:
+        ci = [stats.wilson(k, n) for k, n in zip(out["crashes"], out["cases"], strict=True)]
+        out["crash_pct_low"] = [100 * lo for lo, _ in ci]
+        out["crash_pct_high"] = [100 * hi for _, hi in ci]
+        out["draws"] = results["draw"].nunique()
+    return out
 
 
 def models_of(results: pd.DataFrame) -> list[str]:

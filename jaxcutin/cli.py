@@ -88,6 +88,7 @@ def _parser() -> argparse.ArgumentParser:
                         "ends before its horizon; files go to OUT/full/)")
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
+    _perception_flags(s)
 
     r = sub.add_parser("reproduce", parents=[common],
                        help="every table and figure of the paper, and a report")
@@ -175,6 +176,9 @@ def _parser() -> argparse.ArgumentParser:
     _params_flags(o)
     o.add_argument("--out", help="write the per-step trace to this CSV file")
     o.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+    _perception_flags(o, draws=False)
+    o.add_argument("--draw", default=None, metavar="D",
+                   help="with perception: which draw of --seed, an integer >= 0 (default 0)")
     return p
 
 
@@ -185,6 +189,89 @@ def _params_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dbn-params", metavar="FILE.json",
                    help="the same as --params DBN=FILE.json (required keys threshold, s_v, "
                         "m_v, s_o, m_o; optional: the other DBNParams fields, cc)")
+
+
+PERCEPTION_FLAGS = {"pos_sigma_m": "--noise-pos", "lat_pos_sigma_m": "--noise-pos-lat",
+                    "speed_sigma_mps": "--noise-speed", "lat_speed_sigma_mps": "--noise-speed-lat",
+                    "latency_s": "--latency", "latency_mode": "--latency-mode",
+                    "draws": "--draws", "seed": "--seed", "draw": "--draw"}
+
+
+def _perception_flags(p: argparse.ArgumentParser, draws: bool = True) -> None:
+    g = p.add_argument_group("imperfect perception (what the model sees of the other car)")
+    g.add_argument("--noise-pos", dest="pos_sigma_m", metavar="SIGMA_M",
+                   help="Gaussian noise on its perceived position, m (both axes; default 0)")
+    g.add_argument("--noise-pos-lat", dest="lat_pos_sigma_m", metavar="SIGMA_M",
+                   help="the lateral position's own sigma, m (default: --noise-pos)")
+    g.add_argument("--noise-speed", dest="speed_sigma_mps", metavar="SIGMA_MPS",
+                   help="Gaussian noise on its perceived speed, m/s (both axes; default 0)")
+    g.add_argument("--noise-speed-lat", dest="lat_speed_sigma_mps", metavar="SIGMA_MPS",
+                   help="the lateral speed's own sigma, m/s (default: --noise-speed)")
+    g.add_argument("--latency", dest="latency_s", metavar="SECONDS",
+                   help="sensing latency: the model sees the state this long ago (default 0)")
+    g.add_argument("--latency-mode", default=None,
+                   help="constant (default: round(latency x 10 Hz) steps), fixed_poisson "
+                        "(one Poisson draw per case) or poisson (a draw every step)")
+    if draws:
+        g.add_argument("--draws", default=None, metavar="K",
+                       help="run every case K times with fresh noise (default 1)")
+    g.add_argument("--seed", default=None, metavar="S",
+                   help="the noise's seed, an integer in [0, 2**63) (default 0)")
+
+
+def _number(a: argparse.Namespace, dest: str, lo: float, hi: float, unit: str):
+    raw = getattr(a, dest)
+    if raw is None:
+        return None
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not lo <= v <= hi:  # NaN included
+        raise ValueError(f"{PERCEPTION_FLAGS[dest]} must be a number in [{lo:g}, {hi:g}] "
+                         f"{unit}; got {raw!r}")
+    return v
+
+
+def _integer(a: argparse.Namespace, dest: str, lo: int, hi: int, default: int) -> int:
+    raw = getattr(a, dest, None)
+    if raw is None:
+        return default
+    try:
+        v = int(raw)
+    except ValueError:
+        raise ValueError(f"{PERCEPTION_FLAGS[dest]} must be an integer in [{lo}, {hi}]; "
+                         f"got {raw!r}") from None
+    if not lo <= v <= hi:
+        raise ValueError(f"{PERCEPTION_FLAGS[dest]} must be an integer in [{lo}, {hi}]; "
+                         f"got {raw!r}")
+    return v
+
+
+def _perception(a: argparse.Namespace):
+    """``(Perception or None, draws, seed)`` from the perception flags (checked)."""
+    from . import perception as percep
+
+    hi = percep.MAX_SIGMA
+    vals = {"pos_sigma_m": _number(a, "pos_sigma_m", 0, hi, "m"),
+            "lat_pos_sigma_m": _number(a, "lat_pos_sigma_m", 0, hi, "m"),
+            "speed_sigma_mps": _number(a, "speed_sigma_mps", 0, hi, "m/s"),
+            "lat_speed_sigma_mps": _number(a, "lat_speed_sigma_mps", 0, hi, "m/s"),
+            "latency_s": _number(a, "latency_s", 0, percep.MAX_LATENCY_S, "s")}
+    mode = a.latency_mode
+    if mode is not None and mode not in percep.LATENCY_MODES:
+        raise ValueError(f"--latency-mode must be one of {', '.join(percep.LATENCY_MODES)}; "
+                         f"got {mode!r}")
+    draws = _integer(a, "draws", 1, 100_000, 1)
+    seed = _integer(a, "seed", 0, 2**63 - 1, 0)
+    if all(v is None for v in vals.values()) and mode is None:
+        if draws > 1:
+            raise ValueError("--draws > 1 needs --noise-pos, --noise-speed or --latency: "
+                             "without them every draw is the same")
+        return None, draws, seed
+    given = {k: v for k, v in vals.items() if v is not None}
+    p = percep.Perception(**given, **({"latency_mode": mode} if mode else {}))
+    return percep.check(p, PERCEPTION_FLAGS), draws, seed
 
 
 def _read_cases(path: str) -> pd.DataFrame:
@@ -247,28 +334,42 @@ def cmd_sweep(a: argparse.Namespace) -> int:
                              "end as JRC-FSM ends them")
         cases = scn.validate(_read_cases(a.cases)) if a.cases else None
         params = _model_params(a, names)
+        perception, draws, seed = _perception(a)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
         raise UsageError(_flagged(str(e), cases=a.cases)) from None
 
     what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
             else "+".join(ranges) if len(scn.grids) > 1 else "the reference grid")
-    _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}")
+    seen = ""
+    if perception is not None:
+        seen = f", perception {perception.label()}, {draws} draw(s) of seed {seed}"
+    _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}{seen}")
     results = api.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
         dtype=a.dtype, progress=_err, protocol=a.protocol, params=params,
+        perception=perception, draws=draws, seed=seed,
     )
     timing = results.attrs["timing"]
     if cases is not None:
         path = io.write_csv_atomic(results, out / "cases_results.csv")
         _err(f"wrote {path}")
+        if perception is not None:
+            _err(f"wrote {io.write_summary(api.summary(results), out, a.scenario)}")
     else:
         if a.protocol != "jrc":
             out = out / a.protocol
-        n = io.write_jrc_layout(results, out, a.scenario)
+        n = 0
+        if "draw" in results.columns and draws > 1:  # JRC-FSM's files, one folder a draw
+            for d, g in results.groupby("draw"):
+                n += io.write_jrc_layout(g, out / f"draw_{d}", a.scenario)
+        else:
+            n = io.write_jrc_layout(results, out, a.scenario)
         io.write_summary(api.summary(results), out, a.scenario)
         io.write_csv_atomic(results, out / f"{a.scenario}_results.csv")
-        _err(f"wrote {n} JRC-layout files, summary.csv and {a.scenario}_results.csv under {out}")
+        where = " (draw_D/ a draw)" if draws > 1 else ""
+        _err(f"wrote {n} JRC-layout files{where}, summary.csv and {a.scenario}_results.csv "
+             f"under {out}")
         if a.plot:
             from .plots import crash_maps
 
@@ -472,6 +573,10 @@ def cmd_one_case(a: argparse.Namespace) -> int:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only, not {a.scenario}")
         values = _one_case_values(a, scn)
         scn.validate(pd.DataFrame({k: [v] for k, v in values.items()}))
+        perception, _, seed = _perception(a)
+        draw = _integer(a, "draw", 0, 99_999, 0)
+        if perception is None and a.draw is not None:
+            raise ValueError("--draw needs --noise-pos, --noise-speed or --latency")
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
         raise UsageError(_flagged(_flag_message(str(e), scn), "--model")) from None
@@ -483,7 +588,7 @@ def cmd_one_case(a: argparse.Namespace) -> int:
     model = model_registry.get(a.model)
     df, outcomes = api.traces(a.model, pd.DataFrame({k: [v] for k, v in values.items()}),
                              params=params, dtype=a.dtype, protocol=a.protocol,
-                             scenario=a.scenario)
+                             scenario=a.scenario, perception=perception, seed=seed, draw=draw)
     df, outcome = df.drop(columns="case"), outcomes.iloc[0].to_dict()
     print(scn.case_line(a.model, values))
     for line in scn.describe(model, outcome):
@@ -492,6 +597,16 @@ def cmd_one_case(a: argparse.Namespace) -> int:
         for line in model.describe_trace(df, params or model.params_cls()):
             print(line)
     print(f"steps run: {int(df['active'].sum())} of {scn.steps_of(df)}")
+    if perception is not None:
+        run = df[df["active"]]
+        err = {c: (run[f"perceived_{c}"] - run[c]).std() for c in ("cut_y_m", "cut_vy_mps")
+               if c in run}
+        print(f"perception {perception.label()}, seed {seed}, draw {draw}: perceived minus "
+              "true, standard deviation: "
+              + ", ".join(f"{c} {v:.3f}" for c, v in err.items())
+              + f"; latency {run['latency_steps'].mean():.2f} steps on average"
+              + ("; the DBN's filter restarted "
+                 f"{int(outcome['le_restarts'])} times" if "le_restarts" in outcome else ""))
     return _write_trace(df, out)
 
 

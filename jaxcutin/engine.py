@@ -29,6 +29,8 @@ The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections import OrderedDict
 from functools import partial
 from typing import Any, NamedTuple
@@ -38,7 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import ops
-from .models.base import Obs, SafetyModel, overlap
+from . import perception as percep
+from .models.base import Check, Obs, SafetyModel, overlap
 
 UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
 
@@ -122,24 +125,29 @@ def _select(mask, new, old):
     return jax.tree.map(lambda a, b: op.where(mask, a, b), new, old)
 
 
-def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None):
+def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None, seen=None):
     """Loop index ``k`` of one case: the scene at ``k`` and the control step ``k -> k+1``.
 
     ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None;
-    ``pre`` the model's pre-pass at ``k`` (``Obs.pre``), if it has one.
+    ``pre`` the model's pre-pass at ``k`` (``Obs.pre``), if it has one; ``seen`` the
+    perception at ``k`` (``(per-channel values, absolute, delay)``,
+    :mod:`jaxcutin.perception`), if any: the model reads the watched vehicle as
+    perceived, everything else (the crash test, the TTC, the trace's true columns)
+    the truth.
     """
     op = ops.current()
     scene = scn.observe(c, carry, k, lead)
     if pre is not None:
         scene = scene._replace(obs=scene.obs._replace(pre=pre))
     o, active, ctl = scene.obs, scene.active, scene.controlled
+    o_model = o if seen is None else percep.perceive(o, seen[0], seen[1])
     min_ttc = carry.min_ttc_s
     if scene.ttc_s is not None:
         min_ttc = jnp.where(scene.valid, jnp.fmin(carry.min_ttc_s, scene.ttc_s), min_ttc)
 
     v = carry.ego_v_mps
     chk, v_next, state_next = control(
-        model, model.checks[scn.name], params, o, carry.model_state, carry.was_unsafe,
+        model, model.checks[scn.name], params, o_model, carry.model_state, carry.was_unsafe,
         c.ego_v_mps, c.follow_accel_mps2, c.one,
     )
     state_next = _select(ctl, state_next, carry.model_state)
@@ -204,6 +212,10 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None):
     # back sorted); the model's own columns follow, by name
     row = OrderedDict(scn.row(c, carry, new, scene, chk, base))
     row.update((k, explained[k]) for k in sorted(explained))
+    if seen is not None:  # the watched vehicle: true (where the scenario's row lacks it), seen
+        row.update((k, getattr(o, k)) for k in percep.CHANNELS if k not in row)
+        row.update((f"perceived_{k}", getattr(o_model, k)) for k in percep.CHANNELS)
+        row["latency_steps"] = (jnp.zeros((), jnp.int32) if seen[2] is None else seen[2])
     return new, row
 
 
@@ -225,14 +237,20 @@ def initial_carry(scn, model: SafetyModel, static, params, c):
     return init, n_lead, lead_xs
 
 
-def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None):
+def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None,
+                  q=None):
     """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
 
     A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
-    ``pre_at`` the pre-pass runs here, on this case's own lateral track.
+    ``pre_at`` the pre-pass runs here, on this case's own lateral track (as perceived,
+    with perception). ``q``: this case's :class:`~jaxcutin.perception.Sample` (the
+    watched vehicle as the model perceives it; None: the exact state).
     """
     if model.prepass is not None and pre_at is None:
-        pre = model.prepass(params, scn.lateral_track(c, static))
+        track = scn.lateral_track(c, static)
+        if q is not None:
+            track = percep.lateral_track(track, q)
+        pre = model.prepass(params, track)
 
         def pre_at(k):
             return jax.tree.map(lambda a: a[k], pre)
@@ -240,23 +258,39 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
     def pre_of(k):
         return None if pre_at is None else pre_at(k)
 
+    # the perceived values ride along as the scans' xs: step-major, one contiguous block
+    # per step (read inside the loop instead, vmap would gather them case by case)
+    def seen_xs(values, delays):
+        return None if q is None else (values, delays if trace else None)
+
+    absolute = q is not None and q.delay_lead is not None
+
+    def seen_of(xs_q):
+        return None if xs_q is None else (xs_q[0], absolute, xs_q[1])
+
     init, n_lead, lead_xs = initial_carry(scn, model, static, params, c)
 
     def lead_body(carry, xs):
-        k, lead = xs
-        new, row = step(scn, model, params, c, carry, k, lead, pre_of(k))
+        k, lead, seen = xs
+        new, row = step(scn, model, params, c, carry, k, lead, pre_of(k), seen_of(seen))
         return new, (row if trace else None)
 
-    def main_body(carry, k):
-        new, row = step(scn, model, params, c, carry, k, None, pre_of(k))
+    def main_body(carry, xs):
+        k, seen = xs
+        new, row = step(scn, model, params, c, carry, k, None, pre_of(k), seen_of(seen))
         return new, (row if trace else None)
 
     carry, rows = init, []
+    n_steps = scn.n_steps(static)
     if n_lead:
-        carry, rows_lead = jax.lax.scan(lead_body, carry, (jnp.arange(n_lead), lead_xs))
+        carry, rows_lead = jax.lax.scan(
+            lead_body, carry,
+            (jnp.arange(n_lead), lead_xs, None if q is None else seen_xs(q.lead, q.delay_lead)))
         rows.append(rows_lead)
-    final, rows_main = jax.lax.scan(main_body, carry,
-                                    jnp.arange(n_lead, scn.n_steps(static)), unroll=UNROLL)
+    final, rows_main = jax.lax.scan(
+        main_body, carry,
+        (jnp.arange(n_lead, n_steps), None if q is None else seen_xs(q.main, q.delay_main)),
+        unroll=UNROLL)
     rows.append(rows_main)
     out = {
         "crash": final.crash, "cfs": final.cfs, "pfs": final.pfs,
@@ -265,6 +299,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
         **({"min_ttc_s": final.min_ttc_s} if scn.measures_ttc else {}),
         **({"decel_sq": final.decel_sq} if final.decel_sq is not None else {}),
         **scn.outcome(final.world),
+        **(model.outcome(final.model_state) if model.outcome is not None else {}),
     }
     if not trace:
         return out
@@ -272,13 +307,127 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
     return out, rows
 
 
-def batched(one, model: SafetyModel, params, cases):
+# ---- perception: the watched vehicle's true track, then as perceived -------------------
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _NoParams:
+    pass
+
+
+@functools.cache
+def _observer(scn) -> SafetyModel:
+    """A model that never brakes: its run of ``scn`` records the watched vehicle."""
+    def check(p, s, o):
+        no = jnp.zeros((), bool)
+        zero = jnp.zeros_like(o.ego_v_mps)
+        return Check(safe=jnp.logical_not(no), stop=no, cfs=zero, pfs=zero), s
+
+    return SafetyModel(f"observer of {scn.name}", _NoParams, lambda p: jnp.zeros(()),
+                       {scn.name: check}, lambda p, s, o, chk: (o.ego_v_mps, s))
+
+
+def true_tracks(scn, static, cases):
+    """The watched vehicle's true :data:`~jaxcutin.perception.CHANNELS` at every loop index
+    of every case: four arrays ``(steps, n)``, step-major. The scenario runs alone (the
+    ego holds its first sample): bit for bit what any model's loop observes while its
+    case runs, since no scenario moves the watched vehicle by the ego (tested)."""
+    model, params = _observer(scn), _NoParams()
+
+    def start(c):
+        carry, _, lead_xs = initial_carry(scn, model, static, params, c)
+        return carry, lead_xs
+
+    n_lead = initial_carry(scn, model, static, params, jax.tree.map(lambda x: x[0], cases))[1]
+    carry, lead_xs = jax.vmap(start)(cases)
+    no_hit = jnp.zeros((), bool)
+
+    def one(c, carry, k, lead):
+        scene = scn.observe(c, carry, k, lead)
+        world, _ = scn.advance(c, carry, scene, no_hit, k, lead, model)
+        return carry._replace(world=world), tuple(percep.observed(scene.obs))
+
+    def body(carry, xs):  # a step of every case: the outputs stack step-major
+        k, lead = xs
+        return jax.vmap(one, in_axes=(0, 0, None, 0 if lead is not None else None))(
+            cases, carry, k, lead)
+
+    parts = []
+    if n_lead:
+        lead_steps = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), lead_xs)
+        carry, part = jax.lax.scan(body, carry, (jnp.arange(n_lead), lead_steps))
+        parts.append(part)
+    parts.append(jax.lax.scan(body, carry, (jnp.arange(n_lead, scn.n_steps(static)), None))[1])
+    if len(parts) == 1:
+        return parts[0]
+    return tuple(jnp.concatenate(ch) for ch in zip(*parts, strict=True))
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _perceive(scn, static, pstatic, n, cases, keys, settings):
+    """:func:`perceive` of the first ``n`` cases (the rest pad the generation)."""
+    dtype = cases.freq_hz.dtype
+    n_steps = scn.n_steps(static)
+    n_lead = initial_carry(scn, _observer(scn), static, _NoParams(),
+                           jax.tree.map(lambda x: x[0], cases))[1]
+    st = percep.streams(pstatic, settings, keys)
+
+    def at(_, k):  # every case's draws at index k: the outputs stack step-major
+        return None, percep.draws_at(pstatic, settings, st, k)
+
+    noise, delay = jax.lax.scan(at, None, jnp.arange(n_steps))[1]
+    values = list(noise)
+    if delay is not None:  # latency: the true values at max(k - d, 0), then the noise
+        src = jnp.maximum(jnp.arange(n_steps)[:, None] - delay, 0)
+        values = []
+        for true, z in zip(true_tracks(scn, static, cases), noise, strict=True):
+            seen = jnp.take_along_axis(true, src, axis=0)
+            values.append(seen if z is None else seen + z.astype(dtype))
+
+    def phase(lo, hi):
+        return (tuple(None if v is None else v[lo:hi, :n] for v in values),
+                None if delay is None else delay[lo:hi, :n])
+
+    (lead, d_lead), (main, d_main) = phase(0, n_lead), phase(n_lead, n_steps)
+    return percep.Sample(lead, main, d_lead, d_main)
+
+
+def perceive(scn, cases, perception, seed: int, draw: int, values: np.ndarray):
+    """Draw ``draw`` of ``seed``: the watched vehicle of every case as the models perceive
+    it (:class:`~jaxcutin.perception.Sample`, for :func:`prepare`'s ``perception``).
+    ``values``: the cases' scenario columns (float64, ``(n, columns)``), which key the noise."""
+    freq = float(np.asarray(cases.freq_hz).reshape(-1)[0])
+    settings, pstatic = percep.settings(perception, freq)
+    n = n_cases(cases)
+    # whole vector registers for every case: XLA's scalar remainder loop rounds the
+    # transcendental functions differently, and a case's noise must not depend on its row
+    n_gen = -(-max(n, 1) // GEN_LANES) * GEN_LANES
+    values = np.concatenate([values, np.repeat(values[:1], n_gen - n, axis=0)])
+    return _perceive(scn, scn.static(cases), pstatic, n, _pad(cases, n_gen),
+                     percep.case_keys(seed, draw, values), settings)
+
+
+GEN_LANES = 64  # perception samples are generated for a multiple of this many cases
+
+
+def batched(one, model: SafetyModel, params, cases, axes=0):
     """``one(params, case)`` over every case: vmapped, in chunks of ``model.batch_chunk``
-    cases that stay in cache for models with a large state."""
-    n = jax.tree.leaves(cases)[0].shape[0]
+    cases that stay in cache for models with a large state. ``axes``: the case axis of
+    each leaf of ``cases`` (a prefix tree, as ``vmap``'s ``in_axes``)."""
+    n = n_cases(params)
     if model.batch_chunk and n > model.batch_chunk:
+        if axes != 0:  # lax.map takes cases on the leading axis
+            cases = jax.tree.map(lambda a, x: jnp.moveaxis(x, a, 0), _full_axes(axes, cases),
+                                 cases)
         return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=model.batch_chunk)
-    return jax.vmap(one)(params, cases)
+    return jax.vmap(one, in_axes=(0, axes))(params, cases)
+
+
+def _full_axes(axes, tree):
+    """``axes`` (a prefix of ``tree``) broadcast to every leaf of ``tree``."""
+    return jax.tree.map(lambda a, sub: jax.tree.map(lambda _: a, sub), axes, tree,
+                        is_leaf=lambda x: x is None or isinstance(x, int))
 
 
 PREPASS_CHUNK = 1024  # pre-pass cases per vmap: the DBN's filter windows stay in cache
@@ -296,26 +445,34 @@ def prepasses(scn, model: SafetyModel, static, params, cases):
 
 
 def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
-    """``one(params, (case, index))``: :func:`simulate_case` reading the pre-pass that
-    ``shared = (params, cases)`` of the representative cases gives, computed once here."""
+    """``one(params, (case, index, q))``: :func:`simulate_case` reading the pre-pass that
+    ``shared = (params, cases)`` of the representative cases gives, computed once here
+    (``q``: the case's perception sample or None; a shared pre-pass reads exact tracks)."""
     pre = prepasses(scn, model, static, *shared)
     sim = partial(simulate_case, scn, model, static, trace)
 
     def one(p, ci):
-        c, i = ci
-        return sim(p, c, lambda k: jax.tree.map(lambda a: a[i, k], pre))
+        c, i, *q = ci
+        return sim(p, c, lambda k: jax.tree.map(lambda a: a[i, k], pre),
+                   q=q[0] if q else None)
 
     return one
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=None):
+def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=None, q=None):
     """The batch; ``shared = (params, cases, index)``: the representative cases of the
-    distinct pre-pass inputs, and each case's position among them."""
+    distinct pre-pass inputs, and each case's position among them; ``q``: the perceived
+    watched vehicle (:class:`~jaxcutin.perception.Sample`; None: the exact state)."""
     if shared is None:
-        return batched(partial(simulate_case, scn, model, static, trace), model, params, cases)
+        sim = partial(simulate_case, scn, model, static, trace)
+        if q is None:
+            return batched(sim, model, params, cases)
+        return batched(lambda p, cq: sim(p, cq[0], q=cq[1]), model, params, (cases, q),
+                       (0, percep.Sample.case_axes()))
     one = with_shared_prepass(scn, model, static, trace, shared[:2])
-    return batched(one, model, params, (cases, shared[2]))
+    return batched(one, model, params, (cases, shared[2], q),
+                   (0, 0, None if q is None else percep.Sample.case_axes()))
 
 
 def broadcast_params(params, n: int, dtype=np.float64):
@@ -343,6 +500,20 @@ def _pad(tree, n_pad: int):
     return jax.tree.map(pad, tree)
 
 
+def _pad_axes(tree, axes, n_pad: int):
+    """:func:`_pad` along each leaf's case axis (``axes``: a prefix tree of ints)."""
+    def padx(a, x):
+        if x.shape[a] == n_pad:
+            return x
+        first = jax.lax.slice_in_dim(x, 0, 1, axis=a)
+        return jnp.concatenate([x, jnp.repeat(first, n_pad - x.shape[a], axis=a)], axis=a)
+
+    def pad(a, sub):
+        return jax.tree.map(partial(padx, a), sub)
+
+    return jax.tree.map(pad, axes, tree, is_leaf=lambda x: x is None or isinstance(x, int))
+
+
 def n_cases(cases) -> int:
     return int(np.shape(jax.tree.leaves(cases)[0])[0])
 
@@ -355,12 +526,18 @@ def _mesh():
     return Mesh(np.array(jax.local_devices()), ("cases",))
 
 
-def shard_cases(tree):
-    """Every leaf's leading (case) axis split over all devices (a named sharding)."""
+def shard_cases(tree, axes=0):
+    """Every leaf's case axis (``axes``: a prefix tree; the leading one by default) split
+    over all devices (a named sharding)."""
     from jax.sharding import NamedSharding, PartitionSpec
 
-    sharding = NamedSharding(_mesh(), PartitionSpec("cases"))
-    return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), tree)
+    def put(a, sub):
+        spec = PartitionSpec(*([None] * a), "cases")
+        return jax.tree.map(lambda x: jax.device_put(x, NamedSharding(_mesh(), spec)), sub)
+
+    if axes == 0:
+        return jax.tree.map(lambda x: put(0, np.asarray(x)), tree)
+    return jax.tree.map(put, axes, tree, is_leaf=lambda x: x is None or isinstance(x, int))
 
 
 def replicate(tree):
@@ -389,7 +566,7 @@ def share_tracks(scn, model: SafetyModel, params, cases):
 
 
 def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
-            share: bool = True, min_cases: int = 0):
+            share: bool = True, min_cases: int = 0, perception=None):
     """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
 
     Parameters are broadcast to per-case arrays, small batches are padded to a bucket
@@ -398,9 +575,11 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     parameter structure. A model's pre-pass runs once per distinct track
     (:func:`share_tracks`; ``share=False``: once per case). ``min_cases``: pad to at
     least that many cases, so that batches of several sizes share one compiled program
-    (a Monte Carlo run's last chunk, bisection steps). The function returns the
-    outcome arrays (a dict of ``(n,)``) for the real cases only, and with ``trace``
-    also the rows (a dict of ``(n, steps)``).
+    (a Monte Carlo run's last chunk, bisection steps). ``perception``: the perceived
+    watched vehicle of these cases (:func:`perceive`; None: the model reads the exact
+    state); a pre-pass then reads each case's perceived track. The
+    function returns the outcome arrays (a dict of ``(n,)``) for the real cases only,
+    and with ``trace`` also the rows (a dict of ``(n, steps)``).
     """
     params = model.params_cls() if params is None else params
     n = n_cases(cases)
@@ -409,8 +588,11 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     n_pad = -(-bucket_cases(max(n, min_cases)) // n_dev) * n_dev  # whole shards
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
+    q = perception
+    if q is not None:
+        q = _pad_axes(q, percep.Sample.case_axes(), n_pad)
     shared, n_shared = None, 0
-    if model.prepass is not None and share:
+    if model.prepass is not None and share and q is None:
         first, index = share_tracks(scn, model, p, c)
         n_shared = bucket_cases(len(first))
         first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
@@ -418,16 +600,19 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
                   index)
     if n_dev > 1:  # the case axis split over every device; the shared pre-pass copied
         p, c = shard_cases(p), shard_cases(c)
+        if q is not None:
+            q = shard_cases(q, percep.Sample.case_axes())
         if shared is not None:
             shared = (*replicate(shared[:2]), shard_cases(shared[2]))
     static = (scn, model, scn.static(cases), bool(trace))
-    key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p))
+    key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p),
+           None if q is None else jax.tree.map(np.shape, q))
     fn = _COMPILED.get(key)
     if fn is None:
-        fn = _COMPILED[key] = _run.lower(*static, p, c, shared).compile()
+        fn = _COMPILED[key] = _run.lower(*static, p, c, shared, q).compile()
 
     def execute():
-        return jax.tree.map(lambda x: x[:n], fn(p, c, shared))
+        return jax.tree.map(lambda x: x[:n], fn(p, c, shared, q))
 
     return execute
 

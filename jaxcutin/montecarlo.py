@@ -20,7 +20,6 @@ probability (binomial: the cases are independent draws).
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -33,12 +32,12 @@ from . import __version__, api, io, scenarios
 from . import models as model_registry
 from .models import params as model_params
 from .scenarios import cut_in
+from .stats import Z95, wilson  # noqa: F401 (Z95: part of this module's API)
 
 DISTRIBUTIONS = ("uniform", "grid")
 DEFAULT_RANGES = {"ego_kmh": (5.0, 150.0), "cut_in_kmh": (0.0, 150.0),
                   "long_dist": (0.5, 130.0), "lat_vel": (0.0, 2.5)}
 MAX_CHUNK = 1_000_000
-Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
 
 def default_ranges(scenario: str = "cut_in") -> dict:
@@ -123,17 +122,6 @@ def sample(seed: int, index: int, size: int, distribution: str, ranges: Mapping,
     cut = c0 + (top - c0) * u[:, 1]  # u < 1: below the ego's speed
     return pd.DataFrame({"ego_kmh": ego, "cut_in_kmh": cut, "long_dist": g0 + (g1 - g0) * u[:, 2],
                          "lat_vel": v0 + (v1 - v0) * u[:, 3]})
-
-
-def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
-    """Wilson's score interval for a binomial proportion."""
-    if cases == 0:
-        return (float("nan"), float("nan"))
-    p = crashes / cases
-    d = 1 + z * z / cases
-    centre = (p + z * z / (2 * cases)) / d
-    half = z * math.sqrt(p * (1 - p) / cases + z * z / (4 * cases * cases)) / d
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 class Run:

@@ -34,9 +34,10 @@ def _release_compiled():
 
     import jax
 
-    from jaxcutin import engine
+    from jaxcutin import engine, perception
 
     engine._COMPILED.clear()
+    perception._LAST.clear()
     jax.clear_caches()
     gc.collect()
 

@@ -81,7 +81,7 @@ def test_prepass_is_the_dense_filter_on_the_track():
     static = CUT_IN.static(cases)
     p = DBN.params_cls()
     track = jax.vmap(lambda c: CUT_IN.lateral_track(c, static))(cases)
-    got = np.asarray(jax.vmap(lambda t: dbn.prepass(p, t))(track))
+    got = np.asarray(jax.vmap(lambda t: dbn.prepass(p, t).p_le)(track))
     e_d, e_v = dbn.evidence(p, track.y_m, track.width_m, track.vy_mps)
     c, _ = dbn.network(p)
     dense = np.asarray(jax.vmap(lambda d, v: le.filter_sequence(c, d, v)[1])(e_d, e_v))

@@ -245,6 +245,9 @@ class WindowBelief(NamedTuple):
     belief: jax.Array  # (dy0_size, v_size)
     dy0_at: jax.Array  # grid index of the window's first row
     v_at: jax.Array
+    # this slice's readings had zero mass under the prediction: the filter restarted
+    # from the uniform prior (:func:`_posterior`)
+    restarted: jax.Array = False
 
 
 def _window_at(s: Support, c: LECpts, e_dy0, e_v):
@@ -280,7 +283,9 @@ def window_update(s: Support, c: LECpts, w: WindowBelief | None, started, e_dy0,
         prior = jnp.einsum("jik,ij->kj", move, w.belief) @ walk
         prior = jnp.where(started, prior, 1.0)
     post = _posterior(prior, lik)
-    return WindowBelief(post, d_at, v_at), window_le(s, c, d_at, v_at, post, factors)
+    restarted = jnp.logical_not(jnp.sum(prior * lik) > 0)
+    return (WindowBelief(post, d_at, v_at, restarted),
+            window_le(s, c, d_at, v_at, post, factors))
 
 
 def window_le(s: Support, c: LECpts, d_at, v_at, post, factors=None):
@@ -296,7 +301,8 @@ def window_le(s: Support, c: LECpts, d_at, v_at, post, factors=None):
 
 def window_start(s: Support, dtype) -> WindowBelief:
     """A placeholder window (before the first slice): zeros at the grid's start."""
-    return WindowBelief(jnp.zeros((s.dy0_size, s.v_size), dtype), jnp.int32(0), jnp.int32(0))
+    return WindowBelief(jnp.zeros((s.dy0_size, s.v_size), dtype), jnp.int32(0), jnp.int32(0),
+                        jnp.array(False))
 
 
 def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=None):

@@ -115,6 +115,9 @@ class SafetyModel:
     # changes (the DBN's filter of lateral evidence): the engine runs it once per
     # distinct track and parameter set (:func:`jaxcutin.engine.prepare`)
     prepass: Callable[[Any, LateralTrack], Any] | None = None
+    # per-case outputs from the final state: ``outcome(state) -> {name: value}`` (the
+    # DBN's count of filter restarts); they become result columns of the model's rows
+    outcome: Callable[[Any], dict] | None = None
     # named per-step values for traces (one-case): ``explain(state) -> {column: value}``
     explain: Callable[[Any], dict] | None = None
     # one-case's explanation of a trace: ``describe_trace(trace frame, params) -> lines``

@@ -107,6 +107,14 @@ def network(p: DBNParams):
     return tables(float(p.dy0_sigma_m), float(p.v_sigma_mps), float(p.v_process_sigma_mps))
 
 
+class LEPre(NamedTuple):
+    """The pre-pass at every loop index: ``P(LE | evidence so far)`` and how many times the
+    filter has restarted from the uniform prior so far (readings it could not explain)."""
+
+    p_le: jax.Array
+    restarts: jax.Array  # int32, cumulative
+
+
 class DBNState(NamedTuple):
     brake: cc.BrakeState  # CC_human_driver's reaction state
     # what this step decided, for one-case explanations
@@ -115,6 +123,7 @@ class DBNState(NamedTuple):
     safe_long: jax.Array
     predicted_ahead: jax.Array
     lateral_danger: jax.Array
+    restarts: jax.Array = 0  # the filter's restarts over the indices read so far
 
 
 def init(p: DBNParams) -> DBNState:
@@ -123,6 +132,7 @@ def init(p: DBNParams) -> DBNState:
     return DBNState(
         brake=cc.init(p.cc), p_le=jnp.zeros_like(like), safe_lat=jnp.array(False),
         safe_long=false, predicted_ahead=false, lateral_danger=false,
+        restarts=jnp.int32(0),
     )
 
 
@@ -138,8 +148,9 @@ def evidence(p: DBNParams, cut_y_m, cut_width_m, cut_vy_mps):
             le.evidence_index(cut_vy_mps, GRID.v_mess))
 
 
-def prepass(p: DBNParams, track) -> jax.Array:
-    """``P(LE | evidence up to index k)`` at every loop index of a case: the filter on the
+def prepass(p: DBNParams, track) -> LEPre:
+    """``P(LE | evidence up to index k)`` at every loop index of a case (and the filter's
+    restarts up to ``k``; 0 with ``slices``, which re-runs from the prior): the filter on the
     cut-in car's lateral track, which no model changes, run before the closed loop (once
     per distinct track and parameter set; :func:`jaxcutin.engine.prepare`).
 
@@ -162,14 +173,18 @@ def prepass(p: DBNParams, track) -> jax.Array:
             return (last_d, last_v, seen + 1), p_le
 
         zeros = jnp.zeros((k,), jnp.int32)
-        return jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
+        p_le = jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
+        return LEPre(p_le, jnp.zeros(p_le.shape, jnp.int32))
 
     def window(w, xs):
         started, ed, ev = xs
-        return le.window_update(sup, c, w, started, ed, ev, factors)
+        w, p_le = le.window_update(sup, c, w, started, ed, ev, factors)
+        return w, (p_le, w.restarted)
 
     started = jnp.arange(e_d.shape[0]) > 0
-    return jax.lax.scan(window, le.window_start(sup, dtype), (started, e_d, e_v))[1]
+    _, (p_le, restarted) = jax.lax.scan(window, le.window_start(sup, dtype),
+                                        (started, e_d, e_v))
+    return LEPre(p_le, jnp.cumsum(restarted.astype(jnp.int32)))
 
 
 def predicted_ahead(p: DBNParams, o: Obs):
@@ -185,7 +200,7 @@ def predicted_ahead(p: DBNParams, o: Obs):
 
 def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
     op = ops.current()
-    s = s._replace(p_le=o.pre)  # P(LE) at this index, from the pre-pass
+    s = s._replace(p_le=o.pre.p_le, restarts=o.pre.restarts)  # this index's, from the pre-pass
     safe_long = cc.large_ttc(p.cc, o)  # CC_human_driver's Safe: TTC above the critical
     safe_lat = lat_gap_m(o) > 0
     ahead_then = predicted_ahead(p, o)
@@ -204,6 +219,11 @@ def check(p: DBNParams, s: DBNState, o: Obs) -> tuple[Check, DBNState]:
 def react(p: DBNParams, s: DBNState, o: Obs, c: Check) -> tuple[jax.Array, DBNState]:
     v, brake = cc.react(p.cc, s.brake, o, c)
     return v, s._replace(brake=brake)
+
+
+def outcome(s: DBNState) -> dict:
+    """The filter's restarts over the indices the case read (a result column)."""
+    return {"le_restarts": s.restarts}
 
 
 def explain(s: DBNState) -> dict:
@@ -233,7 +253,7 @@ def describe_trace(df, p: DBNParams) -> list[str]:
 
 MODEL = SafetyModel(
     "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, smooth=True,
-    prepass=prepass,
+    prepass=prepass, outcome=outcome,
     explain=explain, describe_trace=describe_trace, colour="black", marker="x",
     source="Talluri, Madsen, Weidl, Enhancing Safety Standards in Automated Systems Using "
            "Dynamic Bayesian Networks (jaxcutin.paper)",

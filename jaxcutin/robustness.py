@@ -1,0 +1,221 @@
+"""Robustness curves: crash rates, unneeded braking and braking strength under imperfect
+perception, by noise or latency level, with intervals (``jaxcutin robustness``).
+
+At each level of one kind (``pos``: position noise sigma, m; ``speed``: speed noise
+sigma, m/s; ``latency``: seconds) every model runs every case of the grids ``draws``
+times (:mod:`jaxcutin.perception`; paired: in a case and draw all models perceive the
+same trajectory, and levels of one kind share their normal draws). Per model and level:
+
+* ``crash_pct`` with its 95 % Wilson interval over the case-draws (``ci_low``,
+  ``ci_high``): the crash probability of a grid case drawn at random, under this
+  perception;
+* ``unneeded_braking_pct``: of the cases that the same model's noiseless run finishes
+  without an unsafe step, the share of case-draws in which the noisy run has one (braking
+  at a shadow: noise can lower a crash rate this way, so the two are read together);
+* ``mean_peak_decel_mps2``: the mean of the cases' peak deceleration;
+* the DBN's filter restarts per case-draw (``le_restarts``).
+
+``robustness_vs_cc.csv``: each model's crash rate minus CC_human_driver's at the same
+level, with a paired interval: the normal interval on the per-case-draw differences,
+its standard error clustered by case (:func:`jaxcutin.stats.paired_difference`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import api, io, stats
+from . import models as model_registry
+from .perception import LATENCY_MODES, MAX_LATENCY_S, MAX_SIGMA, Perception
+
+KINDS = {"pos": ("pos_sigma_m", "position noise sigma, m", MAX_SIGMA),
+         "speed": ("speed_sigma_mps", "speed noise sigma, m/s", MAX_SIGMA),
+         "latency": ("latency_s", "latency, s", MAX_LATENCY_S)}
+REFERENCE = "CC_human_driver"  # the baseline of the paired differences
+KEYS = ["speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
+COLUMNS = ["model", "protocol", "kind", "level", "draws", "cases", "crashes", "crash_pct",
+           "ci_low", "ci_high", "unneeded_braking_pct", "mean_peak_decel_mps2", "le_restarts"]
+
+
+def check_args(kind: str, levels: Sequence[float], draws: int, latency_mode: str,
+               flags: Mapping | None = None) -> list[float]:
+    """The levels, sorted, or ``ValueError`` naming the argument (or the user's flag)."""
+    flags = flags or {}
+
+    def name(x):
+        return flags.get(x, x)
+
+    if kind not in KINDS:
+        raise ValueError(f"{name('kind')} must be one of {', '.join(KINDS)}; got {kind!r}")
+    hi = KINDS[kind][2]
+    try:
+        values = [float(v) for v in levels]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name('levels')} must be numbers in [0, {hi:g}]; got "
+                         f"{levels!r}") from None
+    if not values:
+        raise ValueError(f"{name('levels')} must give at least one level")
+    bad = [v for v in values if not 0 <= v <= hi]
+    if bad:
+        raise ValueError(f"{name('levels')} must be in [0, {hi:g}] ({KINDS[kind][1]}); got "
+                         f"{bad[0]!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{name('levels')} repeats a level: {values}")
+    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
+        raise ValueError(f"{name('draws')} must be an integer >= 1; got {draws!r}")
+    if latency_mode not in LATENCY_MODES:
+        raise ValueError(f"{name('latency_mode')} must be one of {', '.join(LATENCY_MODES)}; "
+                         f"got {latency_mode!r}")
+    return sorted(values)
+
+
+def perception_at(kind: str, level: float, latency_mode: str = "constant") -> Perception:
+    return Perception(**{KINDS[kind][0]: float(level)}, latency_mode=latency_mode)
+
+
+def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: str = "all",
+               models=None, seed: int = 0, protocol: str = "jrc",
+               latency_mode: str = "constant", params: Mapping | None = None,
+               progress: Callable[[str], None] | None = None, bar: bool | None = None):
+    """``(curve, versus_cc)`` frames (module docstring); ``protocol``: jrc, full or both."""
+    levels = check_args(kind, levels, draws, latency_mode)
+    protocols = ("jrc", "full") if protocol == "both" else (api.check_protocol(protocol),)
+    names = api.scenario_models("cut_in", models)
+    all_params = api.check_params(names, params)
+    api.check_perception(Perception(), draws, seed)
+    say = progress or (lambda s: None)
+    bar = sys.stderr.isatty() if bar is None else bar
+    tq = None
+    runs = len(protocols) * len(levels)
+    if bar:
+        from tqdm import tqdm
+
+        tq = tqdm(total=runs, unit="level", desc=f"robustness {kind}", file=sys.stderr)
+    curve, versus = [], []
+    t0 = time.perf_counter()
+    for proto in protocols:
+        exact = api.sweep(models=names, speed_range=speed_range, params=all_params,
+                          protocol=proto)
+        calm = exact.set_index(["model", *KEYS])["first_unsafe_s"].isna()
+        for level in levels:
+            p = perception_at(kind, level, latency_mode)
+            k = draws if p.active else 1  # level 0: the exact run, which no draw changes
+            res = exact if not p.active else api.sweep(
+                models=names, speed_range=speed_range, params=all_params, protocol=proto,
+                perception=p, draws=k, seed=seed)
+            if "draw" not in res.columns:
+                res = res.assign(draw=0)
+            curve.append(_curve(res, calm, proto, kind, level, k))
+            versus.append(_versus(res, proto, kind, level))
+            if tq is not None:
+                tq.update(1)
+            say(f"{proto} {kind} {level:g}: {k} draw(s) of {len(exact) // len(names):,} cases "
+                f"x {len(names)} models ({time.perf_counter() - t0:.0f} s so far)")
+    if tq is not None:
+        tq.close()
+    return (pd.concat(curve, ignore_index=True)[COLUMNS],
+            pd.concat(versus, ignore_index=True))
+
+
+def _curve(res, calm, proto, kind, level, draws) -> pd.DataFrame:
+    rows = []
+    for model, g in res.groupby("model", sort=False):
+        n, crashes = len(g), int(g["crash"].sum())
+        lo, hi = stats.wilson(crashes, n)
+        was_calm = calm.loc[model].reindex(pd.MultiIndex.from_frame(g[KEYS])).to_numpy()
+        braked = g["first_unsafe_s"].notna().to_numpy()
+        unneeded = 100 * braked[was_calm].mean() if was_calm.any() else np.nan
+        rows.append({"model": model, "protocol": proto, "kind": kind, "level": level,
+                     "draws": draws, "cases": n, "crashes": crashes,
+                     "crash_pct": 100 * crashes / n, "ci_low": 100 * lo, "ci_high": 100 * hi,
+                     "unneeded_braking_pct": unneeded,
+                     "mean_peak_decel_mps2": float(g["peak_decel_mps2"].mean()),
+                     "le_restarts": (float(g["le_restarts"].mean())
+                                     if "le_restarts" in g and g["le_restarts"].notna().any()
+                                     else np.nan)})
+    return pd.DataFrame(rows)
+
+
+def _versus(res, proto, kind, level) -> pd.DataFrame:
+    keyed = res.set_index(["model", "draw", *KEYS])["crash"].astype(float)
+    if REFERENCE not in res["model"].unique():
+        return pd.DataFrame()
+    ref = keyed.loc[REFERENCE]
+    cluster = ref.index.to_frame(index=False).groupby(KEYS, sort=False).ngroup().to_numpy()
+    rows = []
+    for model in res["model"].unique():
+        if model == REFERENCE:
+            continue
+        mine = keyed.loc[model].reindex(ref.index).to_numpy()
+        m, lo, hi = stats.paired_difference(mine, ref.to_numpy(), cluster)
+        # the same two rates as independent samples, for comparison (Newcombe's method
+        # would be the textbook choice; a normal one keeps the comparison like for like)
+        p1, p2, n = mine.mean(), ref.to_numpy().mean(), len(mine)
+        half = stats.Z95 * np.sqrt(p1 * (1 - p1) / n + p2 * (1 - p2) / n)
+        rows.append({"model": model, "protocol": proto, "kind": kind, "level": level,
+                     "versus": REFERENCE, "diff_pct": 100 * m, "diff_low": 100 * lo,
+                     "diff_high": 100 * hi, "unpaired_half_width_pct": 100 * half})
+    return pd.DataFrame(rows)
+
+
+def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
+    """Crash %, unneeded braking %, mean peak deceleration and the crash-rate difference to
+    CC_human_driver against the level, one line per model (both protocols: dashed full)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kind = curve["kind"].iloc[0]
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.6), constrained_layout=True)
+    panels = [("crash_pct", "crash %", "ci_low", "ci_high"),
+              ("unneeded_braking_pct", "unneeded braking %", None, None),
+              ("mean_peak_decel_mps2", "mean peak deceleration, m/s²", None, None)]
+    styles = {"jrc": "-", "full": "--"}
+    for model, g in curve.groupby("model", sort=False):
+        m = model_registry.get(model)
+        for proto, h in g.groupby("protocol", sort=False):
+            label = model if curve["protocol"].nunique() == 1 else f"{model} ({proto})"
+            for ax, (col, _, lo, hi) in zip(axes, panels, strict=False):
+                err = None if lo is None else [h[col] - h[lo], h[hi] - h[col]]
+                ax.errorbar(h["level"], h[col], yerr=err, color=m.colour, marker=m.marker,
+                            ls=styles[proto], capsize=3, label=label)
+    for ax, (_, ylabel, _, _) in zip(axes, panels, strict=False):
+        ax.set_xlabel(KINDS[kind][1])
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    ax = axes[3]
+    if not versus.empty:
+        for model, g in versus.groupby("model", sort=False):
+            m = model_registry.get(model)
+            for proto, h in g.groupby("protocol", sort=False):
+                ax.errorbar(h["level"], h["diff_pct"],
+                            yerr=[h["diff_pct"] - h["diff_low"], h["diff_high"] - h["diff_pct"]],
+                            color=m.colour, marker=m.marker, ls=styles[proto], capsize=3)
+    ax.axhline(0, color="grey", lw=0.8)
+    ax.set_xlabel(KINDS[kind][1])
+    ax.set_ylabel(f"crash % minus {REFERENCE}'s (paired 95 %)")
+    ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    draws = int(curve["draws"].max())
+    fig.suptitle(f"Robustness to {KINDS[kind][1]}: both grids' cases x {draws} draws per "
+                 "level, 95 % intervals")
+    path = Path(path)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def write(curve: pd.DataFrame, versus: pd.DataFrame, out: Path) -> list[Path]:
+    out = Path(out)
+    return [io.write_csv_atomic(curve, out / "robustness.csv"),
+            io.write_csv_atomic(versus, out / "robustness_vs_cc.csv"),
+            plot(curve, versus, out / "robustness.png")]

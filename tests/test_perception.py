@@ -1,0 +1,191 @@
+"""Imperfect perception: exact when off, paired and reproducible draws, the noise and the
+latency that were asked for, the DBN under noise."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import jaxcutin
+from jaxcutin import api, engine, models, scenarios
+from jaxcutin import perception as percep
+from jaxcutin.perception import Perception
+
+MODELS = ["FSM", "RSS", "CC_human_driver", "Reg157", "DBN"]
+CASES = pd.DataFrame({
+    "ego_kmh": [90.0, 60.0, 130.0, 40.0, 70.0, 110.0],
+    "cut_in_kmh": [10.0, 30.0, 100.0, 20.0, 40.0, 10.0],
+    "long_dist": [30.0, 12.0, 80.0, 5.0, 45.0, 100.0],
+    "lat_vel": [0.5, 1.2, 0.3, 0.0, 1.7, 0.9],
+})
+NOISY = Perception(pos_sigma_m=0.2, speed_sigma_mps=0.3, latency_s=0.3, latency_mode="poisson")
+
+
+def _bits_equal(a: pd.DataFrame, b: pd.DataFrame, cols) -> None:
+    for c in cols:
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        if x.dtype.kind == "f":
+            assert (x.view(np.int64) == y.view(np.int64)).all(), c
+        else:
+            assert (x == y).all(), c
+
+
+def test_all_zero_is_todays_sweep_bit_for_bit():
+    base = jaxcutin.sweep(cases=CASES)
+    zero = jaxcutin.sweep(cases=CASES, perception=Perception(), draws=2, seed=9)
+    assert (zero["draw"].unique() == [0, 1]).all()
+    for d in (0, 1):
+        _bits_equal(base, zero[zero["draw"] == d].reset_index(drop=True), base.columns)
+
+
+@pytest.mark.parametrize("scenario", ["cut_in", "cut_out", "car_following"])
+def test_the_true_track_is_what_every_models_loop_observes(scenario):
+    """The layer's premise: the scenario alone records the watched vehicle bit for bit as
+    each model's own loop observes it (while the case runs): a perceived track of zero
+    delay and no noise, read as absolute values, gives every outcome exactly."""
+    scn = scenarios.get(scenario)
+    frame = scn.case_frame(cases=CASES) if scenario == "cut_in" else \
+        scn.case_frame("grid").sample(40, random_state=1).reset_index(drop=True)
+    for name in api.scenario_models(scenario, None):
+        m = models.get(name)
+        cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
+        static = scn.static(cases)
+        # jitted, as the engine runs it (op by op, XLA rounds the lead-in sums otherwise)
+        true = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(scn, static, cases)
+        n_lead = engine.initial_carry(scn, m, static, m.params_cls(),
+                                      engine.jax.tree.map(lambda x: x[0], cases))[1]
+        zero = np.zeros(true[0].shape, np.int32)
+        q = percep.Sample(tuple(t[:n_lead] for t in true), tuple(t[n_lead:] for t in true),
+                          zero[:n_lead], zero[n_lead:])
+        exact = engine.prepare(scn, m, cases, trace=True)()
+        seen = engine.prepare(scn, m, cases, trace=True, perception=q)()
+        for k in exact[0]:
+            a, b = np.asarray(exact[0][k]), np.asarray(seen[0][k])
+            assert a.tobytes() == b.tobytes(), (name, k)
+        rows = seen[1]
+        act = np.asarray(rows["active"])
+        for c in percep.CHANNELS:
+            got, want = np.asarray(rows[f"perceived_{c}"]), np.asarray(rows[c])
+            assert (got[act].view(np.int64) == want[act].view(np.int64)).all(), (name, c)
+
+
+def _trace(model, perception=NOISY, seed=3, draw=0, cases=CASES.iloc[:1], **kw):
+    return api.traces(model, cases, perception=perception, seed=seed, draw=draw, **kw)[0]
+
+
+def test_every_model_sees_the_same_perceived_trajectory_and_reruns_are_identical():
+    cols = [*percep.PERCEIVED, "latency_steps"]
+    first = _trace("FSM")
+    for m in MODELS[1:]:
+        t = _trace(m)
+        valid = t["step"] < len(first)
+        _bits_equal(first, t[valid], cols)
+    _bits_equal(first, _trace("FSM"), cols)  # a rerun
+    other = _trace("FSM", seed=4)
+    assert not np.allclose(other["perceived_cut_y_m"], first["perceived_cut_y_m"])
+    draw1 = _trace("FSM", draw=1)
+    assert not np.allclose(draw1["perceived_cut_y_m"], first["perceived_cut_y_m"])
+
+
+def test_a_cases_noise_is_its_own_whatever_its_row_or_batch():
+    """The same case in another row, among other cases, or in a batch whose scan is longer
+    (a larger lateral speed lengthens the lead-in) perceives the same."""
+    alone = _trace("CC_human_driver", cases=CASES.iloc[[1]])
+    moved = CASES.iloc[[5, 3, 1]].reset_index(drop=True)
+    longer = pd.concat([moved, pd.DataFrame({"ego_kmh": [80.0], "cut_in_kmh": [10.0],
+                                             "long_dist": [20.0], "lat_vel": [6.0]})],
+                       ignore_index=True)
+    for frame in (moved, longer):
+        t = api.traces("CC_human_driver", frame, perception=NOISY, seed=3)[0]
+        t = t[t["case"] == 2].reset_index(drop=True)
+        _bits_equal(alone, t, [*percep.PERCEIVED, "latency_steps", "ego_v_mps"])
+    swept = jaxcutin.sweep(models="CC_human_driver,DBN", cases=moved, perception=NOISY, seed=3)
+    single = jaxcutin.sweep(models="CC_human_driver,DBN", cases=CASES.iloc[[1]],
+                            perception=NOISY, seed=3)
+    got = swept[swept["lat_vel"] == 1.2].reset_index(drop=True)
+    _bits_equal(single, got, ["crash", "min_ttc", "peak_decel_mps2", "le_restarts"])
+
+
+def test_the_noise_has_the_asked_spread():
+    p = Perception(pos_sigma_m=0.3, speed_sigma_mps=0.5)
+    t = _trace("CC_human_driver", perception=p, protocol="full")
+    for c, sigma in (("cut_x_m", 0.3), ("cut_y_m", 0.3), ("cut_vy_mps", 0.5),
+                     ("cut_vx_mps", 0.5)):
+        err = t[f"perceived_{c}"] - t[c]
+        assert abs(err.std() / sigma - 1) < 0.15, c
+        assert abs(err.mean()) < 0.2 * sigma, c
+    lat_only = Perception(lat_pos_sigma_m=0.2)
+    t = _trace("CC_human_driver", perception=lat_only, protocol="full")
+    assert (t["perceived_cut_x_m"] == t["cut_x_m"]).all()  # a quiet channel stays exact
+    assert abs((t["perceived_cut_y_m"] - t["cut_y_m"]).std() / 0.2 - 1) < 0.15
+
+
+@pytest.mark.parametrize("latency_s, d", [(0.3, 3), (0.25, 2), (0.04, 0)])
+def test_constant_latency_reads_the_truth_d_steps_back(latency_s, d):
+    t = _trace("CC_human_driver", perception=Perception(latency_s=latency_s), protocol="full")
+    assert (t["latency_steps"] == d).all()  # round half to even, as Python's round
+    for c in ("cut_x_m", "cut_y_m", "cut_vy_mps"):
+        src = np.maximum(np.arange(len(t)) - d, 0)
+        assert (t[f"perceived_{c}"].to_numpy() == t[c].to_numpy()[src]).all(), c
+
+
+def test_poisson_latency_has_the_asked_mean():
+    t = _trace("CC_human_driver", perception=Perception(latency_s=0.4, latency_mode="poisson"),
+               protocol="full", cases=CASES)
+    lat = t["latency_steps"]
+    assert abs(lat.mean() - 4.0) < 0.25 and abs(lat.var() - 4.0) < 0.8
+    fixed = _trace("CC_human_driver", perception=Perception(0, 0, 0.4, "fixed_poisson"),
+                   cases=CASES, protocol="full")
+    per_case = fixed.groupby("case")["latency_steps"]
+    assert (per_case.nunique() == 1).all() and per_case.first().nunique() > 1
+
+
+def test_float32_runs_see_the_same_noise():
+    a = _trace("CC_human_driver", perception=Perception(0.2, 0.2))
+    b = _trace("CC_human_driver", perception=Perception(0.2, 0.2), dtype="float32")
+    n = min(len(a), len(b))
+    err64 = (a["perceived_cut_y_m"] - a["cut_y_m"])[:n]
+    err32 = (b["perceived_cut_y_m"] - b["cut_y_m"])[:n]
+    np.testing.assert_allclose(err32, err64, atol=1e-5)
+
+
+def test_the_dbn_under_noise_counts_its_restarts_and_never_gives_nan():
+    res = jaxcutin.sweep(models="DBN", cases=CASES, perception=NOISY, draws=2)
+    assert (res["le_restarts"] >= 0).all() and res["le_restarts"].sum() > 0
+    quiet = jaxcutin.sweep(models="DBN", cases=CASES, perception=Perception())
+    assert quiet["le_restarts"].sum() < res.groupby("draw")["le_restarts"].sum().min()
+    t = _trace("DBN")
+    assert t["p_le"].notna().all() and t["p_le"].between(0, 1).all()
+    wide = dataclasses.replace(models.get("DBN").params_cls(), dy0_sigma_m=0.2,
+                               v_sigma_mps=0.3)
+    matched = jaxcutin.sweep(models="DBN", cases=CASES, perception=NOISY, draws=2,
+                             params={"DBN": wide})
+    assert matched["le_restarts"].sum() < res["le_restarts"].sum()
+
+
+def test_the_lane_scenarios_take_perception_too():
+    for scenario in ("cut_out", "car_following"):
+        scn = scenarios.get(scenario)
+        frame = scn.case_frame("grid").iloc[::25].reset_index(drop=True)
+        res = jaxcutin.sweep(scenario=scenario, models="FSM", cases=frame, perception=NOISY)
+        base = jaxcutin.sweep(scenario=scenario, models="FSM", cases=frame)
+        assert len(res) == len(base) and (res["pfs"] != base["pfs"]).any(), scenario
+        steps = api.traces("FSM", frame.iloc[:2], scenario=scenario, perception=NOISY)[0]
+        err = steps["perceived_cut_x_m"] - steps["cut_x_m"]
+        assert err.abs().max() > 0.1 and steps["latency_steps"].max() > 0, scenario
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(perception=Perception(pos_sigma_m=-0.1)), "pos_sigma_m must be in [0, 100]"),
+    (dict(perception=Perception(latency_s=-1)), "latency_s must be in [0, 10]"),
+    (dict(perception=Perception(latency_mode="sometimes")), "latency_mode must be one of"),
+    (dict(perception=Perception(0.1), draws=0), "draws must be an integer >= 1"),
+    (dict(perception=Perception(0.1), seed=1.5), "seed must be an integer"),
+    (dict(draws=3), "draws > 1 needs perception"),
+])
+def test_bad_perception_settings_are_refused(kw, msg):
+    with pytest.raises(ValueError, match=msg.replace("[", r"\[").replace("]", r"\]")):
+        jaxcutin.sweep(cases=CASES, **kw)
