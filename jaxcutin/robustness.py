@@ -17,7 +17,8 @@ same trajectory, and levels of one kind share their normal draws). Per model and
 
 ``robustness_vs_cc.csv``: each model's crash rate minus CC_human_driver's at the same
 level, with a paired interval: the normal interval on the per-case-draw differences,
-its standard error clustered by case (:func:`jaxcutin.stats.paired_difference`).
+its standard error clustered by case (:func:`jaxcutin.stats.paired_difference`), and
+beside it the half-width two independent samples of the same rates would give.
 """
 
 from __future__ import annotations
@@ -153,14 +154,10 @@ def _versus(res, proto, kind, level) -> pd.DataFrame:
         if model == REFERENCE:
             continue
         mine = keyed.loc[model].reindex(ref.index).to_numpy()
-        m, lo, hi = stats.paired_difference(mine, ref.to_numpy(), cluster)
-        # the same two rates as independent samples, for comparison (Newcombe's method
-        # would be the textbook choice; a normal one keeps the comparison like for like)
-        p1, p2, n = mine.mean(), ref.to_numpy().mean(), len(mine)
-        half = stats.Z95 * np.sqrt(p1 * (1 - p1) / n + p2 * (1 - p2) / n)
+        m, lo, hi, alone = stats.paired_difference(mine, ref.to_numpy(), cluster)
         rows.append({"model": model, "protocol": proto, "kind": kind, "level": level,
                      "versus": REFERENCE, "diff_pct": 100 * m, "diff_low": 100 * lo,
-                     "diff_high": 100 * hi, "unpaired_half_width_pct": 100 * half})
+                     "diff_high": 100 * hi, "unpaired_half_width_pct": 100 * alone})
     return pd.DataFrame(rows)
 
 

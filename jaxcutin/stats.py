@@ -18,29 +18,41 @@ def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
     d = 1 + z * z / cases
     centre = (p + z * z / (2 * cases)) / d
     half = z * math.sqrt(p * (1 - p) / cases + z * z / (4 * cases * cases)) / d
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    lo = 0.0 if crashes == 0 else max(0.0, centre - half)  # exact ends (no rounding above 0)
+    hi = 1.0 if crashes == cases else min(1.0, centre + half)
+    return (lo, hi)
 
 
-def paired_difference(a, b, cluster=None, z: float = Z95) -> tuple[float, float, float]:
-    """``(mean, low, high)`` of ``mean(a - b)`` for paired 0/1 outcomes (two models on the
-    same cases and draws), a normal interval on the paired differences.
-
-    With ``cluster`` (the case of each pair), the standard error is the cluster-robust one
-    (the draws of a case are independent given the case, but a case's pairs are not
-    independent of each other through the case): ``sqrt(sum_c (sum_{i in c} (d_i - m))^2) / N``.
-    Pairing removes what the two models share, so the interval is narrower than the one
-    of two independent rates whenever their outcomes agree more than by chance.
-    """
-    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    n = d.size
-    if n == 0:
-        return (float("nan"),) * 3
-    m = float(d.mean())
+def clustered_se(x, cluster=None) -> float:
+    """The standard error of ``mean(x)``; with ``cluster`` (a label per value) the
+    cluster-robust one, ``sqrt(k / (k - 1) sum_c (sum_{i in c} (x_i - m))^2) / N`` over the
+    ``k`` clusters (values of one cluster, the draws of one case, are not independent)."""
+    x = np.asarray(x, np.float64)
+    n = x.size
+    if n < 2:
+        return float("nan")
     if cluster is None:
-        se = float(d.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
-    else:
-        _, inv = np.unique(np.asarray(cluster), return_inverse=True)
-        sums = np.bincount(inv.reshape(-1), weights=d - m)
-        k = sums.size
-        se = float(math.sqrt((sums ** 2).sum() * k / max(k - 1, 1)) / n)
-    return m, m - z * se, m + z * se
+        return float(x.std(ddof=1) / math.sqrt(n))
+    _, inv = np.unique(np.asarray(cluster), return_inverse=True)
+    sums = np.bincount(inv.reshape(-1), weights=x - x.mean())
+    k = sums.size
+    return float(math.sqrt((sums ** 2).sum() * k / max(k - 1, 1)) / n)
+
+
+def paired_difference(a, b, cluster=None, z: float = Z95) -> tuple[float, float, float, float]:
+    """``(mean, low, high, unpaired half-width)`` of ``mean(a - b)`` for paired outcomes
+    (two models on the same cases and draws): a normal interval on the paired
+    differences, its standard error clustered by ``cluster`` (the case of each pair)
+    where given (:func:`clustered_se`).
+
+    Pairing removes what the two models share: the last value is the half-width the same
+    two rates would get as independent samples (``z sqrt(se_a^2 + se_b^2)``, clustered
+    alike), for comparison.
+    """
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.size == 0:
+        return (float("nan"),) * 4
+    m = float((a - b).mean())
+    half = z * clustered_se(a - b, cluster)
+    alone = z * math.sqrt(clustered_se(a, cluster) ** 2 + clustered_se(b, cluster) ** 2)
+    return m, m - half, m + half, alone
