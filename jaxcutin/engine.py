@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from collections import OrderedDict
 from functools import partial
 from typing import Any, NamedTuple
@@ -364,9 +365,14 @@ def true_tracks(scn, static, cases):
     return tuple(jnp.concatenate(ch) for ch in zip(*parts, strict=True))
 
 
+_true_tracks = jax.jit(true_tracks, static_argnums=(0, 1))
+_TRUE: dict = {}  # the last cases' true tracks: the same in every draw of a sweep
+
+
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _perceive(scn, static, pstatic, n, cases, keys, settings):
-    """:func:`perceive` of the first ``n`` cases (the rest pad the generation)."""
+def _perceive(scn, static, pstatic, n, cases, keys, settings, true=None):
+    """:func:`perceive` of the first ``n`` cases (the rest pad the generation); ``true``:
+    their :func:`true_tracks` (needed with latency)."""
     dtype = cases.freq_hz.dtype
     n_steps = scn.n_steps(static)
     n_lead = initial_carry(scn, _observer(scn), static, _NoParams(),
@@ -381,8 +387,8 @@ def _perceive(scn, static, pstatic, n, cases, keys, settings):
     if delay is not None:  # latency: the true values at max(k - d, 0), then the noise
         src = jnp.maximum(jnp.arange(n_steps)[:, None] - delay, 0)
         values = []
-        for true, z in zip(true_tracks(scn, static, cases), noise, strict=True):
-            seen = jnp.take_along_axis(true, src, axis=0)
+        for track, z in zip(true, noise, strict=True):
+            seen = jnp.take_along_axis(track, src, axis=0)
             values.append(seen if z is None else seen + z.astype(dtype))
 
     def phase(lo, hi):
@@ -404,8 +410,17 @@ def perceive(scn, cases, perception, seed: int, draw: int, values: np.ndarray):
     # transcendental functions differently, and a case's noise must not depend on its row
     n_gen = -(-max(n, 1) // GEN_LANES) * GEN_LANES
     values = np.concatenate([values, np.repeat(values[:1], n_gen - n, axis=0)])
-    return _perceive(scn, scn.static(cases), pstatic, n, _pad(cases, n_gen),
-                     percep.case_keys(seed, draw, values), settings)
+    padded, static = _pad(cases, n_gen), scn.static(cases)
+    true = None
+    if pstatic[1] != "none":  # latency: the true tracks, made once for all draws
+        leaves = [np.asarray(x) for x in jax.tree.leaves(padded)]
+        key = (scn, static, hashlib.sha1(b"".join(x.tobytes() for x in leaves)).hexdigest())
+        if key not in _TRUE:
+            _TRUE.clear()
+            _TRUE[key] = _true_tracks(scn, static, padded)
+        true = _TRUE[key]
+    return _perceive(scn, static, pstatic, n, padded, percep.case_keys(seed, draw, values),
+                     settings, true)
 
 
 GEN_LANES = 64  # perception samples are generated for a multiple of this many cases

@@ -305,13 +305,14 @@ def markdown(mach: dict, peaks: dict | None, df: pd.DataFrame, lim: pd.DataFrame
     return "\n".join(lines) + "\n"
 
 
-def update_readme(text: str, path: Path = ROOT / "README.md") -> None:
+def update_readme(text: str, path: Path = ROOT / "README.md", begin: str = BEGIN,
+                  end: str = END) -> None:
     readme = path.read_text()
-    if BEGIN not in readme or END not in readme:
-        sys.exit(f"{path} has no {BEGIN} ... {END} block to replace")
-    head, rest = readme.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{text}{END}{tail}")
+    if begin not in readme or end not in readme:
+        sys.exit(f"{path} has no {begin} ... {end} block to replace")
+    head, rest = readme.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{begin}\n{text}{end}{tail}")
 
 
 def main() -> None:

@@ -38,6 +38,7 @@ def _release_compiled():
 
     engine._COMPILED.clear()
     perception._LAST.clear()
+    engine._TRUE.clear()
     jax.clear_caches()
     gc.collect()
 
