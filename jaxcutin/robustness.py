@@ -40,8 +40,9 @@ KINDS = {"pos": ("pos_sigma_m", "position noise sigma, m", MAX_SIGMA),
          "latency": ("latency_s", "latency, s", MAX_LATENCY_S)}
 REFERENCE = "CC_human_driver"  # the baseline of the paired differences
 KEYS = ["speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
-COLUMNS = ["model", "protocol", "kind", "level", "draws", "cases", "crashes", "crash_pct",
-           "ci_low", "ci_high", "unneeded_braking_pct", "mean_peak_decel_mps2", "le_restarts"]
+COLUMNS = ["model", "protocol", "speed_range", "kind", "level", "draws", "cases", "crashes",
+           "crash_pct", "ci_low", "ci_high", "unneeded_braking_pct", "mean_peak_decel_mps2",
+           "le_restarts"]
 
 
 def check_args(kind: str, levels: Sequence[float], draws: int, latency_mode: str,
@@ -112,7 +113,8 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
                 perception=p, draws=k, seed=seed)
             if "draw" not in res.columns:
                 res = res.assign(draw=0)
-            curve.append(_curve(res, calm, proto, kind, level, k))
+            curve.append(_curve(res, calm, proto, kind, level, k).assign(
+                speed_range=speed_range))
             versus.append(_versus(res, proto, kind, level))
             if tq is not None:
                 tq.update(1)
@@ -201,8 +203,10 @@ def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
     ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     draws = int(curve["draws"].max())
-    fig.suptitle(f"Robustness to {KINDS[kind][1]}: both grids' cases x {draws} draws per "
-                 "level, 95 % intervals")
+    grid = {"all": "both grids'", "low": "the low grid's", "high": "the high grid's"}
+    fig.suptitle(f"Robustness to {KINDS[kind][1]}: "
+                 f"{grid.get(curve['speed_range'].iloc[0], 'the')} cases x {draws} draws per "
+                 "level (level 0: the exact run), 95 % intervals; dashed: protocol full")
     path = Path(path)
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)

@@ -165,7 +165,8 @@ def test_figures_and_crash_maps_draw_from_a_small_sweep(tmp_path):
 def test_two_devices_equal_one_bit_for_bit(tmp_path):
     """The case axis sharded over 2 host devices (XLA's forced device count, the user's
     XLA_FLAGS kept): both grids, all five models, both protocols, off-grid cases and a
-    trace, bit for bit what one device gives."""
+    trace, with and without perception noise and latency, bit for bit what one device
+    gives."""
     import pickle
     import subprocess
     import sys
@@ -201,6 +202,9 @@ cases = pd.DataFrame({"ego_kmh": rng.uniform(20, 140, 301), "long_dist": rng.uni
 cases["cut_in_kmh"] = cases["ego_kmh"] * rng.uniform(0.1, 0.9, 301)
 res["off"] = jaxcutin.sweep(models="all", cases=cases)
 res["trace"] = jaxcutin.traces("DBN", cases.iloc[:3])[0]
+seen = jaxcutin.Perception(0.2, 0.2, 0.3, "poisson")
+res["seen"] = jaxcutin.sweep(models="all", cases=cases, perception=seen, draws=2)
+res["seen_trace"] = jaxcutin.traces("DBN", cases.iloc[:3], perception=seen)[0]
 pickle.dump(res, open(sys.argv[1], "wb"))
 print("devices", jax.device_count(), file=sys.stderr)
 """

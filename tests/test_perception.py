@@ -189,3 +189,28 @@ def test_the_lane_scenarios_take_perception_too():
 def test_bad_perception_settings_are_refused(kw, msg):
     with pytest.raises(ValueError, match=msg.replace("[", r"\[").replace("]", r"\]")):
         jaxcutin.sweep(cases=CASES, **kw)
+
+
+@pytest.mark.slow
+def test_the_perception_path_is_exact_on_both_grids_for_every_model():
+    """Both grids, all five models: a perceived track equal to the truth (zero delay, no
+    noise, read as absolute values through the layer) gives every outcome bit for bit;
+    and an all-zero Perception is today's sweep."""
+    scn = scenarios.get("cut_in")
+    frame = scn.case_frame("all")
+    for name in MODELS:
+        m = models.get(name)
+        cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
+        static = scn.static(cases)
+        true = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(scn, static, cases)
+        n_lead = static + 1
+        zero = np.zeros(true[0].shape, np.int32)
+        q = percep.Sample(tuple(t[:n_lead] for t in true), tuple(t[n_lead:] for t in true),
+                          zero[:n_lead], zero[n_lead:])
+        exact = engine.prepare(scn, m, cases)()
+        seen = engine.prepare(scn, m, cases, perception=q)()
+        for k in exact:
+            assert np.asarray(exact[k]).tobytes() == np.asarray(seen[k]).tobytes(), (name, k)
+    base = jaxcutin.sweep(models=MODELS)
+    zero = jaxcutin.sweep(models=MODELS, perception=Perception())
+    _bits_equal(base, zero, base.columns)
