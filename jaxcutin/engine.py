@@ -445,25 +445,33 @@ def _full_axes(axes, tree):
                         is_leaf=lambda x: x is None or isinstance(x, int))
 
 
-PREPASS_CHUNK = 1024  # pre-pass cases per vmap: the DBN's filter windows stay in cache
+PREPASS_CHUNK = 128  # pre-pass cases per vmap: the DBN's filter windows stay in cache
 
 
-def prepasses(scn, model: SafetyModel, static, params, cases):
-    """The model's pre-pass on each case's lateral track: arrays ``(n, loop indices)``."""
-    def one(p, c):
-        return model.prepass(p, scn.lateral_track(c, static))
+def prepasses(scn, model: SafetyModel, static, params, cases, q=None):
+    """The model's pre-pass on each case's lateral track (as perceived, with ``q``, a
+    :class:`~jaxcutin.perception.Sample`): arrays ``(n, loop indices)``, in chunks of
+    :data:`PREPASS_CHUNK` cases (measured: a noisy draw's filters over both grids 5.5 s
+    in chunks of 128, 11.9 s all at once, on a loaded machine)."""
+    def one(p, c, qq):
+        track = scn.lateral_track(c, static)
+        if qq is not None:
+            track = percep.lateral_track(track, qq)
+        return model.prepass(p, track)
 
+    if q is not None:  # cases on the leading axis, as lax.map takes them
+        q = jax.tree.map(lambda a, x: jax.tree.map(lambda y: jnp.moveaxis(y, a, 0), x),
+                         percep.Sample.case_axes(), q,
+                         is_leaf=lambda x: x is None or isinstance(x, int))
     n = jax.tree.leaves(cases)[0].shape[0]
     if n > PREPASS_CHUNK:
-        return jax.lax.map(lambda pc: one(*pc), (params, cases), batch_size=PREPASS_CHUNK)
-    return jax.vmap(one)(params, cases)
+        return jax.lax.map(lambda pcq: one(*pcq), (params, cases, q), batch_size=PREPASS_CHUNK)
+    return jax.vmap(one)(params, cases, q)
 
 
-def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
-    """``one(params, (case, index, q))``: :func:`simulate_case` reading the pre-pass that
-    ``shared = (params, cases)`` of the representative cases gives, computed once here
-    (``q``: the case's perception sample or None; a shared pre-pass reads exact tracks)."""
-    pre = prepasses(scn, model, static, *shared)
+def with_prepass(scn, model: SafetyModel, static, trace: bool, pre):
+    """``one(params, (case, index, q))``: :func:`simulate_case` reading its pre-pass from
+    row ``index`` of ``pre`` (:func:`prepasses`; ``q``: the case's perception sample)."""
     sim = partial(simulate_case, scn, model, static, trace)
 
     def one(p, ci):
@@ -474,20 +482,33 @@ def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
     return one
 
 
+def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
+    """:func:`with_prepass` for the pre-pass of ``shared = (params, cases)``, the
+    representative cases of the distinct exact tracks, computed once here."""
+    return with_prepass(scn, model, static, trace, prepasses(scn, model, static, *shared))
+
+
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=None, q=None):
     """The batch; ``shared = (params, cases, index)``: the representative cases of the
     distinct pre-pass inputs, and each case's position among them; ``q``: the perceived
-    watched vehicle (:class:`~jaxcutin.perception.Sample`; None: the exact state)."""
-    if shared is None:
-        sim = partial(simulate_case, scn, model, static, trace)
-        if q is None:
-            return batched(sim, model, params, cases)
-        return batched(lambda p, cq: sim(p, cq[0], q=cq[1]), model, params, (cases, q),
-                       (0, percep.Sample.case_axes()))
-    one = with_shared_prepass(scn, model, static, trace, shared[:2])
-    return batched(one, model, params, (cases, shared[2], q),
-                   (0, 0, None if q is None else percep.Sample.case_axes()))
+    watched vehicle (:class:`~jaxcutin.perception.Sample`; None: the exact state). A
+    pre-pass that cannot be shared (``share=False``, perception) runs per case, in chunks,
+    before the loop."""
+    axes = (0, 0, None if q is None else percep.Sample.case_axes())
+    if shared is not None:
+        one = with_shared_prepass(scn, model, static, trace, shared[:2])
+        return batched(one, model, params, (cases, shared[2], q), axes)
+    if model.prepass is not None:
+        pre = prepasses(scn, model, static, params, cases, q)
+        index = jnp.arange(n_cases(params), dtype=jnp.int32)
+        one = with_prepass(scn, model, static, trace, pre)
+        return batched(one, model, params, (cases, index, q), axes)
+    sim = partial(simulate_case, scn, model, static, trace)
+    if q is None:
+        return batched(sim, model, params, cases)
+    return batched(lambda p, cq: sim(p, cq[0], q=cq[1]), model, params, (cases, q),
+                   (0, percep.Sample.case_axes()))
 
 
 def broadcast_params(params, n: int, dtype=np.float64):

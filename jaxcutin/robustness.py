@@ -102,8 +102,9 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     curve, versus = [], []
     t0 = time.perf_counter()
     for proto in protocols:
+        # the exact run, with a perception run's columns (the DBN's restarts included)
         exact = api.sweep(models=names, speed_range=speed_range, params=all_params,
-                          protocol=proto)
+                          protocol=proto, perception=Perception())
         calm = exact.set_index(["model", *KEYS])["first_unsafe_s"].isna()
         for level in levels:
             p = perception_at(kind, level, latency_mode)
@@ -111,8 +112,6 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
             res = exact if not p.active else api.sweep(
                 models=names, speed_range=speed_range, params=all_params, protocol=proto,
                 perception=p, draws=k, seed=seed)
-            if "draw" not in res.columns:
-                res = res.assign(draw=0)
             curve.append(_curve(res, calm, proto, kind, level, k).assign(
                 speed_range=speed_range))
             versus.append(_versus(res, proto, kind, level))
@@ -172,7 +171,8 @@ def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     kind = curve["kind"].iloc[0]
-    fig, axes = plt.subplots(1, 4, figsize=(19, 4.6), constrained_layout=True)
+    fig, grid_axes = plt.subplots(2, 2, figsize=(13, 9.5), constrained_layout=True)
+    axes = grid_axes.ravel()
     panels = [("crash_pct", "crash %", "ci_low", "ci_high"),
               ("unneeded_braking_pct", "unneeded braking %", None, None),
               ("mean_peak_decel_mps2", "mean peak deceleration, m/s²", None, None)]
@@ -201,12 +201,15 @@ def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
     ax.set_xlabel(KINDS[kind][1])
     ax.set_ylabel(f"crash % minus {REFERENCE}'s (paired 95 %)")
     ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5),
+               fontsize=9)
     draws = int(curve["draws"].max())
     grid = {"all": "both grids'", "low": "the low grid's", "high": "the high grid's"}
     fig.suptitle(f"Robustness to {KINDS[kind][1]}: "
                  f"{grid.get(curve['speed_range'].iloc[0], 'the')} cases x {draws} draws per "
-                 "level (level 0: the exact run), 95 % intervals; dashed: protocol full")
+                 "level (level 0: the exact run), 95 % intervals"
+                 + ("; dashed: protocol full" if curve["protocol"].nunique() > 1 else ""))
     path = Path(path)
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
