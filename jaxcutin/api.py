@@ -124,12 +124,17 @@ def check_perception(perception, draws: int = 1, seed: int = 0, flags: dict | No
     draws = percep.check_draws(draws, flags.get("draws", "draws"))
     seed = percep.check_seed(seed, flags.get("seed", "seed"))
     if isinstance(perception, Mapping):
+        fields = [f.name for f in dataclasses.fields(percep.Perception)]
+        unknown = sorted(set(perception) - set(fields))
+        if unknown:
+            raise ValueError(f"perception has unknown field(s) {unknown}; its fields: "
+                             f"{', '.join(fields)}")
         perception = percep.Perception(**perception)
     if perception is not None:
         percep.check(perception, flags)
-    elif draws > 1:
-        raise ValueError(f"{flags.get('draws', 'draws')} > 1 needs perception noise or "
-                         "latency: without them every draw is the same")
+    if draws > 1 and (perception is None or not perception.random()):
+        raise ValueError(f"{flags.get('draws', 'draws')} > 1 needs perception noise or a "
+                         "Poisson latency: without them every draw is the same")
     return perception, draws, seed
 
 
@@ -204,10 +209,18 @@ def sweep(
             if perception is not None:
                 res = with_perception_columns(res, model, out, perception, seed, draw)
             parts.append(res)
+    release_samples()
     result = pd.concat(parts, ignore_index=True)
     result.attrs["timing"] = timing
     result.attrs["scenario"] = scenario
     return result
+
+
+def release_samples() -> None:
+    """Drop the perception samples kept for the models of a draw (hundreds of MB for the
+    grids)."""
+    percep._LAST.clear()
+    engine._TRUE.clear()
 
 
 def with_perception_columns(res: pd.DataFrame, model, out: Mapping, perception, seed: int,
@@ -256,6 +269,7 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
         "case": np.repeat(np.arange(n), n_steps), "step": steps,
         "time_s": steps / cut_in.FREQ_HZ, **{k: v.reshape(-1) for k, v in rows.items()},
     })
+    release_samples()
     m = model_registry.get(model)
     outcomes = scn.result_frame(m, frame, extra, out, protocol)
     steps = scn.trace_frame(df)
@@ -287,14 +301,17 @@ def trace(
 
 
 def lane_trace(scenario: str, model: str, params=None, dtype: str = "float64",
-               **case: float) -> tuple[pd.DataFrame, dict]:
+               perception: percep.Perception | Mapping | None = None, seed: int = 0,
+               draw: int = 0, **case: float) -> tuple[pd.DataFrame, dict]:
     """Per-step trace of one lane-scenario case and its outcome.
 
     ``case`` holds the scenario's columns (``Scenario.case_columns``), e.g.
-    ``lane_trace("cut_out", "FSM", velocity=60, front_distance=30, lateral_velocities=-1)``.
+    ``lane_trace("cut_out", "FSM", velocity=60, front_distance=30, lateral_velocities=-1)``;
+    ``perception``, ``seed``, ``draw``: see :func:`traces`.
     """
     frame = pd.DataFrame({k: [v] for k, v in case.items()})
-    df, outcomes = traces(model, frame, params, dtype, scenario=scenario)
+    df, outcomes = traces(model, frame, params, dtype, scenario=scenario,
+                          perception=perception, seed=seed, draw=draw)
     return df.drop(columns="case"), outcomes.iloc[0].to_dict()
 
 
@@ -314,14 +331,23 @@ def summary(results: pd.DataFrame, scenario: str | None = None) -> pd.DataFrame:
     scenarios: per model and velocity). ``scenario`` defaults to the sweep's own.
 
     A perception run's draws are pooled (``cases`` counts case-draws) and each crash %
-    gains its 95 % Wilson score interval, ``crash_pct_low`` and ``crash_pct_high``
-    (Wilson treats the case-draws as independent: for a fixed grid, where only the
-    draws are random, that is conservative), and ``draws``."""
-    out = scenarios.get(scenario or results.attrs.get("scenario", "cut_in")).summary(results)
+    gains its 95 % Wilson score interval, ``crash_pct_low`` and ``crash_pct_high``, with
+    the draws of a case counted as one cluster (:func:`jaxcutin.stats.wilson_clustered`:
+    the interval of the crash probability of a case drawn at random from the group),
+    and ``draws``."""
+    scn = scenarios.get(scenario or results.attrs.get("scenario", "cut_in"))
+    out = scn.summary(results)
     if "draw" in results.columns:
-        ci = [stats.wilson(k, n) for k, n in zip(out["crashes"], out["cases"], strict=True)]
-        out["crash_pct_low"] = [100 * lo for lo, _ in ci]
-        out["crash_pct_high"] = [100 * hi for _, hi in ci]
+        keys = list(out.columns[:list(out.columns).index("cases")])
+        case = [c for c in ("speed_range", *scn.case_columns) if c in results.columns]
+        cluster = results.groupby(case, sort=False).ngroup()
+        ci = {}
+        for k, g in results.groupby(keys, sort=False):
+            ci[k if isinstance(k, tuple) else (k,)] = stats.wilson_clustered(
+                g["crash"].to_numpy(), cluster.loc[g.index].to_numpy())
+        rows = [ci[tuple(r)] for r in out[keys].itertuples(index=False)]
+        out["crash_pct_low"] = [100 * lo for lo, _ in rows]
+        out["crash_pct_high"] = [100 * hi for _, hi in rows]
         out["draws"] = results["draw"].nunique()
     return out
 

@@ -171,7 +171,8 @@ def _parser() -> argparse.ArgumentParser:
     rb.add_argument("--models", default=None,
                     help="comma-separated model names, or 'all' (default: every cut-in model)")
     rb.add_argument("--latency-mode", default="constant",
-                    help="with --kind latency: constant (default), fixed_poisson or poisson")
+                    help="with --kind latency: constant (default; one draw per level, as no "
+                         "draw differs), fixed_poisson or poisson")
     rb.add_argument("--protocol", default="jrc", help="jrc (default), full or both")
     rb.add_argument("--seed", default="0", metavar="S",
                     help="the noise's seed, an integer in [0, 2**63) (default 0)")
@@ -287,14 +288,15 @@ def _perception(a: argparse.Namespace):
                          f"got {mode!r}")
     draws = _integer(a, "draws", 1, 100_000, 1)
     seed = _integer(a, "seed", 0, 2**63 - 1, 0)
-    if all(v is None for v in vals.values()) and mode is None:
-        if draws > 1:
-            raise ValueError("--draws > 1 needs --noise-pos, --noise-speed or --latency: "
-                             "without them every draw is the same")
-        return None, draws, seed
-    given = {k: v for k, v in vals.items() if v is not None}
-    p = percep.Perception(**given, **({"latency_mode": mode} if mode else {}))
-    return percep.check(p, PERCEPTION_FLAGS), draws, seed
+    p = None
+    if any(v is not None for v in vals.values()) or mode is not None:
+        given = {k: v for k, v in vals.items() if v is not None}
+        p = percep.check(percep.Perception(**given, **({"latency_mode": mode} if mode else {})),
+                         PERCEPTION_FLAGS)
+    if draws > 1 and (p is None or not p.random()):
+        raise ValueError("--draws > 1 needs --noise-pos, --noise-speed or a Poisson "
+                         "--latency: with these settings every draw is the same")
+    return p, draws, seed
 
 
 def _read_cases(path: str) -> pd.DataFrame:
@@ -635,8 +637,9 @@ def cmd_one_case(a: argparse.Namespace) -> int:
         scn.validate(pd.DataFrame({k: [v] for k, v in values.items()}))
         perception, _, seed = _perception(a)
         draw = _integer(a, "draw", 0, 99_999, 0)
-        if perception is None and a.draw is not None:
-            raise ValueError("--draw needs --noise-pos, --noise-speed or --latency")
+        if perception is None and (a.draw is not None or a.seed is not None):
+            flag = "--draw" if a.draw is not None else "--seed"
+            raise ValueError(f"{flag} needs --noise-pos, --noise-speed or --latency")
         out = io.check_out_file(a.out) if a.out else None
     except ValueError as e:
         raise UsageError(_flagged(_flag_message(str(e), scn), "--model")) from None

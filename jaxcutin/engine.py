@@ -330,10 +330,12 @@ def _observer(scn) -> SafetyModel:
 
 
 def true_tracks(scn, static, cases):
-    """The watched vehicle's true :data:`~jaxcutin.perception.CHANNELS` at every loop index
-    of every case: four arrays ``(steps, n)``, step-major. The scenario runs alone (the
-    ego holds its first sample): bit for bit what any model's loop observes while its
-    case runs, since no scenario moves the watched vehicle by the ego (tested)."""
+    """``(tracks, which)``: the true :data:`~jaxcutin.perception.CHANNELS` of every vehicle
+    the ego may watch (:meth:`~jaxcutin.scenarios.base.Scenario.watched`; ``tracks[v][i]``:
+    vehicle ``v``'s channel ``i``, ``(steps, n)``, step-major) and which of them the ego
+    watches at each index (``(steps, n)``). The scenario runs alone (the ego holds its
+    first sample): bit for bit what any model's loop observes while its case runs, since
+    no scenario moves the watched vehicles by the ego (tested)."""
     model, params = _observer(scn), _NoParams()
 
     def start(c):
@@ -347,7 +349,9 @@ def true_tracks(scn, static, cases):
     def one(c, carry, k, lead):
         scene = scn.observe(c, carry, k, lead)
         world, _ = scn.advance(c, carry, scene, no_hit, k, lead, model)
-        return carry._replace(world=world), tuple(percep.observed(scene.obs))
+        candidates, which = scn.watched(scene)
+        return carry._replace(world=world), (
+            tuple(tuple(percep.observed(o)) for o in candidates), which)
 
     def body(carry, xs):  # a step of every case: the outputs stack step-major
         k, lead = xs
@@ -362,7 +366,7 @@ def true_tracks(scn, static, cases):
     parts.append(jax.lax.scan(body, carry, (jnp.arange(n_lead, scn.n_steps(static)), None))[1])
     if len(parts) == 1:
         return parts[0]
-    return tuple(jnp.concatenate(ch) for ch in zip(*parts, strict=True))
+    return jax.tree.map(lambda *p: jnp.concatenate(p), *parts)
 
 
 _true_tracks = jax.jit(true_tracks, static_argnums=(0, 1))
@@ -384,11 +388,17 @@ def _perceive(scn, static, pstatic, n, cases, keys, settings, true=None):
 
     noise, delay = jax.lax.scan(at, None, jnp.arange(n_steps))[1]
     values = list(noise)
-    if delay is not None:  # latency: the true values at max(k - d, 0), then the noise
-        src = jnp.maximum(jnp.arange(n_steps)[:, None] - delay, 0)
+    if delay is not None:  # latency: the watched vehicle's true values at max(k - d, 0)
+        steps = jnp.arange(n_steps, dtype=jnp.int32)[:, None]
+        src = jnp.maximum(steps - delay, 0)
+        delay = steps - src  # the delay applied (less than d in the first d steps)
+        tracks, which = true
         values = []
-        for track, z in zip(true, noise, strict=True):
-            seen = jnp.take_along_axis(track, src, axis=0)
+        for i, z in enumerate(noise):
+            seen = jnp.take_along_axis(tracks[0][i], src, axis=0)
+            for v in range(1, len(tracks)):  # the vehicle watched at k, as it was at src
+                seen = jnp.where(which == v, jnp.take_along_axis(tracks[v][i], src, axis=0),
+                                 seen)
             values.append(seen if z is None else seen + z.astype(dtype))
 
     def phase(lo, hi):
@@ -642,7 +652,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
             shared = (*replicate(shared[:2]), shard_cases(shared[2]))
     static = (scn, model, scn.static(cases), bool(trace))
     key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p),
-           None if q is None else jax.tree.map(np.shape, q))
+           None if q is None else jax.tree.map(lambda x: (np.shape(x), x.dtype.name), q))
     fn = _COMPILED.get(key)
     if fn is None:
         fn = _COMPILED[key] = _run.lower(*static, p, c, shared, q).compile()

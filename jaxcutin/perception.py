@@ -84,6 +84,11 @@ class Perception:
         """False when every setting is zero: the layer is left out (today's results)."""
         return any(s > 0 for s in self.sigmas) or self.latency_s > 0
 
+    def random(self, freq_hz: float = 10.0) -> bool:
+        """Whether draws differ: some noise, or a Poisson latency of a nonzero mean."""
+        return any(s > 0 for s in self.sigmas) or (
+            self.latency_mode != "constant" and max_delay(self, freq_hz) > 0)
+
     def columns(self) -> dict:
         """The settings as result columns."""
         s = self.sigmas

@@ -6,9 +6,9 @@ sigma, m/s; ``latency``: seconds) every model runs every case of the grids ``dra
 times (:mod:`jaxcutin.perception`; paired: in a case and draw all models perceive the
 same trajectory, and levels of one kind share their normal draws). Per model and level:
 
-* ``crash_pct`` with its 95 % Wilson interval over the case-draws (``ci_low``,
-  ``ci_high``): the crash probability of a grid case drawn at random, under this
-  perception;
+* ``crash_pct`` with its 95 % Wilson interval (``ci_low``, ``ci_high``), the draws of a
+  case one cluster (:func:`jaxcutin.stats.wilson_clustered`): the crash probability of
+  a grid case drawn at random, under this perception;
 * ``unneeded_braking_pct``: of the cases that the same model's noiseless run finishes
   without an unsafe step, the share of case-draws in which the noisy run has one (braking
   at a shadow: noise can lower a crash rate this way, so the two are read together);
@@ -33,6 +33,7 @@ import pandas as pd
 
 from . import api, io, stats
 from . import models as model_registry
+from . import perception as percep
 from .perception import LATENCY_MODES, MAX_LATENCY_S, MAX_SIGMA, Perception
 
 KINDS = {"pos": ("pos_sigma_m", "position noise sigma, m", MAX_SIGMA),
@@ -74,6 +75,9 @@ def check_args(kind: str, levels: Sequence[float], draws: int, latency_mode: str
     if latency_mode not in LATENCY_MODES:
         raise ValueError(f"{name('latency_mode')} must be one of {', '.join(LATENCY_MODES)}; "
                          f"got {latency_mode!r}")
+    if kind != "latency" and latency_mode != "constant":
+        raise ValueError(f"{name('latency_mode')} is for {name('kind')} latency; got "
+                         f"{name('kind')} {kind}")
     return sorted(values)
 
 
@@ -89,8 +93,10 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     levels = check_args(kind, levels, draws, latency_mode)
     protocols = ("jrc", "full") if protocol == "both" else (api.check_protocol(protocol),)
     names = api.scenario_models("cut_in", models)
+    if REFERENCE not in names:  # the reference of the paired differences runs too
+        names = [*names, REFERENCE]
     all_params = api.check_params(names, params)
-    api.check_perception(Perception(), draws, seed)
+    percep.check_seed(seed)
     say = progress or (lambda s: None)
     bar = sys.stderr.isatty() if bar is None else bar
     tq = None
@@ -108,7 +114,7 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
         calm = exact.set_index(["model", *KEYS])["first_unsafe_s"].isna()
         for level in levels:
             p = perception_at(kind, level, latency_mode)
-            k = draws if p.active else 1  # level 0: the exact run, which no draw changes
+            k = draws if p.random() else 1  # level 0, constant latency: no draw differs
             res = exact if not p.active else api.sweep(
                 models=names, speed_range=speed_range, params=all_params, protocol=proto,
                 perception=p, draws=k, seed=seed)
@@ -129,7 +135,8 @@ def _curve(res, calm, proto, kind, level, draws) -> pd.DataFrame:
     rows = []
     for model, g in res.groupby("model", sort=False):
         n, crashes = len(g), int(g["crash"].sum())
-        lo, hi = stats.wilson(crashes, n)
+        lo, hi = stats.wilson_clustered(g["crash"].to_numpy(),
+                                        g.groupby(KEYS, sort=False).ngroup().to_numpy())
         was_calm = calm.loc[model].reindex(pd.MultiIndex.from_frame(g[KEYS])).to_numpy()
         braked = g["first_unsafe_s"].notna().to_numpy()
         unneeded = 100 * braked[was_calm].mean() if was_calm.any() else np.nan

@@ -18,9 +18,27 @@ def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
     d = 1 + z * z / cases
     centre = (p + z * z / (2 * cases)) / d
     half = z * math.sqrt(p * (1 - p) / cases + z * z / (4 * cases * cases)) / d
-    lo = 0.0 if crashes == 0 else max(0.0, centre - half)  # exact ends (no rounding above 0)
-    hi = 1.0 if crashes == cases else min(1.0, centre + half)
+    lo = 0.0 if crashes <= 0 else max(0.0, centre - half)  # exact ends (no rounding above 0)
+    hi = 1.0 if crashes >= cases else min(1.0, centre + half)
     return (lo, hi)
+
+
+def wilson_clustered(x, cluster, z: float = Z95) -> tuple[float, float]:
+    """Wilson's interval for the mean of 0/1 outcomes ``x`` that come in clusters (the
+    draws of one case): the effective sample size is ``n / deff``, the design effect
+    ``deff`` the clustered variance of the mean over the independent one (Kish). Identical
+    draws count as one case; independent ones as many."""
+    x = np.asarray(x, np.float64)
+    n = x.size
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = float(x.mean())
+    n_eff = float(n)
+    if 0 < p < 1 and n > 1:
+        # against the same small-sample convention: one value a cluster gives deff = 1
+        deff = clustered_se(x, cluster) ** 2 / (p * (1 - p) / (n - 1))
+        n_eff = min(float(n), n / max(deff, 1e-12))
+    return wilson(p * n_eff, n_eff, z)
 
 
 def clustered_se(x, cluster=None) -> float:

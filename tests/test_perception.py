@@ -35,10 +35,12 @@ def _bits_equal(a: pd.DataFrame, b: pd.DataFrame, cols) -> None:
 
 def test_all_zero_is_todays_sweep_bit_for_bit():
     base = jaxcutin.sweep(cases=CASES)
-    zero = jaxcutin.sweep(cases=CASES, perception=Perception(), draws=2, seed=9)
-    assert (zero["draw"].unique() == [0, 1]).all()
-    for d in (0, 1):
-        _bits_equal(base, zero[zero["draw"] == d].reset_index(drop=True), base.columns)
+    zero = jaxcutin.sweep(cases=CASES, perception=Perception(), seed=9)
+    assert (zero["draw"] == 0).all() and (zero["noise_pos_m"] == 0).all()
+    _bits_equal(base, zero, base.columns)
+    # a delay that rounds to 0 steps runs the layer, and is exact too
+    short = jaxcutin.sweep(cases=CASES, perception=Perception(latency_s=0.04))
+    _bits_equal(base, short, base.columns)
 
 
 @pytest.mark.parametrize("scenario", ["cut_in", "cut_out", "car_following"])
@@ -54,7 +56,14 @@ def test_the_true_track_is_what_every_models_loop_observes(scenario):
         cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
         static = scn.static(cases)
         # jitted, as the engine runs it (op by op, XLA rounds the lead-in sums otherwise)
-        true = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(scn, static, cases)
+        tracks, which = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(
+            scn, static, cases)
+        true = []
+        for i in range(4):  # the vehicle watched at each index (a select: signed zeros kept)
+            v = np.asarray(tracks[0][i])
+            for j in range(1, len(tracks)):
+                v = np.where(np.asarray(which) == j, np.asarray(tracks[j][i]), v)
+            true.append(v)
         n_lead = engine.initial_carry(scn, m, static, m.params_cls(),
                                       engine.jax.tree.map(lambda x: x[0], cases))[1]
         zero = np.zeros(true[0].shape, np.int32)
@@ -126,7 +135,8 @@ def test_the_noise_has_the_asked_spread():
 @pytest.mark.parametrize("latency_s, d", [(0.3, 3), (0.25, 2), (0.04, 0)])
 def test_constant_latency_reads_the_truth_d_steps_back(latency_s, d):
     t = _trace("CC_human_driver", perception=Perception(latency_s=latency_s), protocol="full")
-    assert (t["latency_steps"] == d).all()  # round half to even, as Python's round
+    # round half to even, as Python's round; the delay applied: less in the first d steps
+    assert (t["latency_steps"] == np.minimum(t["step"], d)).all()
     for c in ("cut_x_m", "cut_y_m", "cut_vy_mps"):
         src = np.maximum(np.arange(len(t)) - d, 0)
         assert (t[f"perceived_{c}"].to_numpy() == t[c].to_numpy()[src]).all(), c
@@ -135,11 +145,11 @@ def test_constant_latency_reads_the_truth_d_steps_back(latency_s, d):
 def test_poisson_latency_has_the_asked_mean():
     t = _trace("CC_human_driver", perception=Perception(latency_s=0.4, latency_mode="poisson"),
                protocol="full", cases=CASES)
-    lat = t["latency_steps"]
+    lat = t.loc[t["step"] >= 20, "latency_steps"]  # past the first steps (k - d < 0)
     assert abs(lat.mean() - 4.0) < 0.25 and abs(lat.var() - 4.0) < 0.8
     fixed = _trace("CC_human_driver", perception=Perception(0, 0, 0.4, "fixed_poisson"),
                    cases=CASES, protocol="full")
-    per_case = fixed.groupby("case")["latency_steps"]
+    per_case = fixed[fixed["step"] >= 20].groupby("case")["latency_steps"]
     assert (per_case.nunique() == 1).all() and per_case.first().nunique() > 1
 
 
@@ -178,6 +188,24 @@ def test_the_lane_scenarios_take_perception_too():
         assert err.abs().max() > 0.1 and steps["latency_steps"].max() > 0, scenario
 
 
+def test_cut_out_latency_delays_the_vehicle_watched_now():
+    """JRC-FSM's fork perceives the vehicle its loop watches at k (the car moving out once
+    it has crashed into the stopped one, else the stopped car) as that vehicle was at
+    k - d: after the front crash, the crashed car's own earlier (moving) state."""
+    case = pd.DataFrame({"velocity": [50.0], "front_distance": [2.0],
+                         "lateral_velocities": [-0.1]})
+    d = 5
+    t = api.traces("FSM", case, scenario="cut_out", perception=Perception(latency_s=0.5))[0]
+    exact = api.traces("FSM", case, scenario="cut_out")[0]
+    crashed = np.flatnonzero(t["crash_front_after"].to_numpy())
+    j = int(crashed[0])  # the first index watching the crashed car
+    ahead = exact["ahead_x_m"].to_numpy()  # the car moving out, index by index
+    for k in range(j, j + d + 2):
+        want = ahead[max(k - d, 0)] if t["crash_front_after"].iloc[k] else None
+        if want is not None:
+            assert t["perceived_cut_x_m"].iloc[k] == want, k
+
+
 @pytest.mark.parametrize("kw, msg", [
     (dict(perception=Perception(pos_sigma_m=-0.1)), "pos_sigma_m must be in [0, 100]"),
     (dict(perception=Perception(latency_s=-1)), "latency_s must be in [0, 10]"),
@@ -185,6 +213,8 @@ def test_the_lane_scenarios_take_perception_too():
     (dict(perception=Perception(0.1), draws=0), "draws must be an integer >= 1"),
     (dict(perception=Perception(0.1), seed=1.5), "seed must be an integer"),
     (dict(draws=3), "draws > 1 needs perception"),
+    (dict(perception=Perception(latency_s=0.3), draws=3), "draws > 1 needs perception"),
+    (dict(perception={"noise_pos_m": 0.1}), "perception has unknown field"),
 ])
 def test_bad_perception_settings_are_refused(kw, msg):
     with pytest.raises(ValueError, match=msg.replace("[", r"\[").replace("]", r"\]")):
@@ -202,7 +232,9 @@ def test_the_perception_path_is_exact_on_both_grids_for_every_model():
         m = models.get(name)
         cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
         static = scn.static(cases)
-        true = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(scn, static, cases)
+        tracks, _ = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(
+            scn, static, cases)
+        true = tracks[0]  # cut-in: one vehicle
         n_lead = static + 1
         zero = np.zeros(true[0].shape, np.int32)
         q = percep.Sample(tuple(t[:n_lead] for t in true), tuple(t[n_lead:] for t in true),

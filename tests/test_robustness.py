@@ -26,6 +26,20 @@ def test_paired_interval_by_hand_and_narrower_than_unpaired():
     assert se_c == pytest.approx(np.sqrt((sums ** 2).sum() * 2) / 8)
 
 
+def test_clustered_wilson_counts_identical_draws_once():
+    rng = np.random.default_rng(0)
+    one = (rng.uniform(size=400) < 0.2).astype(float)
+    cases = np.arange(400)
+    lo1, hi1 = stats.wilson_clustered(one, cases)
+    assert (lo1, hi1) == pytest.approx(stats.wilson(one.sum(), 400))
+    same = np.concatenate([one, one, one])  # three identical draws
+    lo3, hi3 = stats.wilson_clustered(same, np.concatenate([cases] * 3))
+    assert (lo3, hi3) == pytest.approx((lo1, hi1), rel=1e-3)
+    fresh = np.concatenate([one, (rng.uniform(size=800) < 0.2).astype(float)])
+    lo, hi = stats.wilson_clustered(fresh, np.concatenate([cases] * 3))
+    assert hi - lo < hi1 - lo1  # independent draws do narrow it
+
+
 @pytest.mark.parametrize("argv, message", [
     (["sweep", "--range", "low", "--noise-pos", "-0.1"], "--noise-pos must be a number in [0"),
     (["sweep", "--range", "low", "--noise-speed", "fast"], "--noise-speed must be a number"),
@@ -49,6 +63,12 @@ def test_paired_interval_by_hand_and_narrower_than_unpaired():
     (["robustness", "--kind", "latency", "--latency-mode", "x"], "--latency-mode must be one"),
     (["robustness", "--kind", "pos", "--protocol", "x"], "--protocol must be jrc, full or both"),
     (["robustness", "--kind", "pos", "--seed", "x"], "--seed must be an integer"),
+    (["robustness", "--kind", "pos", "--latency-mode", "poisson"],
+     "--latency-mode is for --kind latency"),
+    (["one-case", "--model", "FSM", "--ego-speed", "60", "--cut-in-speed", "10",
+      "--front-distance", "20", "--lateral-speed", "1", "--seed", "3"], "--seed needs"),
+    (["sweep", "--range", "low", "--latency", "0.3", "--draws", "2"],
+     "--draws > 1 needs --noise-pos, --noise-speed or a Poisson --latency"),
 ])
 def test_bad_perception_input_names_the_flag_before_compiling(argv, message, tmp_path, capsys,
                                                               monkeypatch):
@@ -94,7 +114,7 @@ def test_one_case_writes_the_perceived_columns(tmp_path, capsys):
     df = pd.read_csv(out)
     for c in ("cut_x_m", "cut_y_m", "cut_vx_mps", "cut_vy_mps"):
         assert c in df and f"perceived_{c}" in df
-    assert (df["latency_steps"] == 2).all()
+    assert (df["latency_steps"] == df["step"].clip(upper=2)).all()
 
 
 @pytest.mark.slow

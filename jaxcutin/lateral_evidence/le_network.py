@@ -305,10 +305,12 @@ def window_start(s: Support, dtype) -> WindowBelief:
                         jnp.array(False))
 
 
-def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=None):
+def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=None,
+                   restarts: bool = False):
     """P(LE) from only the last ``K`` slices (the paper's 15-slice DBN): the window filter
     re-run from the uniform prior over ``e_*_last`` (arrays ``(K,)``, oldest first), of
-    which the last ``min(n_seen, K)`` are real readings."""
+    which the last ``min(n_seen, K)`` are real readings. With ``restarts``: ``(P(LE),
+    whether the newest reading restarted the filter)``."""
     k = e_dy0_last.shape[0]
     n_seen = jnp.minimum(n_seen, k)
     w, p = window_start(s, c.dy0_mess.dtype), jnp.zeros((), c.dy0_mess.dtype)
@@ -318,7 +320,7 @@ def sliding_filter(s: Support, c: LECpts, e_dy0_last, e_v_last, n_seen, factors=
                                      factors)
         w = jax.tree.map(partial(jnp.where, real), w_new, w)
         p = jnp.where(real, p_new, p)
-    return p
+    return (p, w.restarted) if restarts else p
 
 
 def window_beliefs(s: Support, c: LECpts, e_dy0, e_v) -> WindowBelief:

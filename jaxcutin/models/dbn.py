@@ -150,7 +150,8 @@ def evidence(p: DBNParams, cut_y_m, cut_width_m, cut_vy_mps):
 
 def prepass(p: DBNParams, track) -> LEPre:
     """``P(LE | evidence up to index k)`` at every loop index of a case (and the filter's
-    restarts up to ``k``; 0 with ``slices``, which re-runs from the prior): the filter on the
+    restarts up to ``k``; with ``slices``, the slices whose newest reading the last K could
+    not explain): the filter on the
     cut-in car's lateral track, which no model changes, run before the closed loop (once
     per distinct track and parameter set; :func:`jaxcutin.engine.prepare`).
 
@@ -169,12 +170,13 @@ def prepass(p: DBNParams, track) -> LEPre:
             last_d, last_v, seen = carry
             last_d = jnp.concatenate([last_d[1:], xs[0][None]])
             last_v = jnp.concatenate([last_v[1:], xs[1][None]])
-            p_le = le.sliding_filter(sup, c, last_d, last_v, seen + 1, factors)
-            return (last_d, last_v, seen + 1), p_le
+            p_le, restarted = le.sliding_filter(sup, c, last_d, last_v, seen + 1, factors,
+                                                restarts=True)
+            return (last_d, last_v, seen + 1), (p_le, restarted)
 
         zeros = jnp.zeros((k,), jnp.int32)
-        p_le = jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
-        return LEPre(p_le, jnp.zeros(p_le.shape, jnp.int32))
+        p_le, restarted = jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
+        return LEPre(p_le, jnp.cumsum(restarted.astype(jnp.int32)))
 
     def window(w, xs):
         started, ed, ev = xs

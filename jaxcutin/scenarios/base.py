@@ -38,6 +38,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
@@ -176,6 +177,15 @@ class Scenario:
         """``(world, plan)``: the scenario's state at ``k + 1`` and the ego's ``(x, v)``
         plan where the model does not drive it (None: the model always drives)."""
         raise NotImplementedError
+
+    def watched(self, scene):
+        """``(candidates, which)``: the vehicles the ego may watch at this index (each an
+        :class:`~jaxcutin.models.base.Obs`) and which of them ``scene.obs`` is (int). The
+        perception layer delays each candidate along its own track and picks the one
+        watched now (JRC-FSM's perception fork: the vehicle chosen at ``k``, as it was at
+        ``k - d``). Their motion must not depend on the ego (it is recorded once, the
+        scenario alone). Default: one vehicle, ``scene.obs``."""
+        return (scene.obs,), jnp.zeros((), jnp.int32)
 
     def lateral_track(self, c, static):
         """:class:`~jaxcutin.models.base.LateralTrack`: the watched vehicle's lateral

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..engine import Scene
-from ..models.base import lon_gap_m
+from ..models.base import Obs, lon_gap_m
 from . import _lane, cut_in
 
 WANDERING_ZONE_M = -0.375
@@ -69,6 +69,8 @@ class Seen(NamedTuple):
     crash_front: jax.Array
     first_watch: jax.Array
     front_gap_m: jax.Array  # to the car moving out
+    front: Obs  # what the ego would see of either car (imperfect perception delays each
+    stopped: Obs  # along its own track: Scenario.watched)
 
 
 class CutOut(_lane.LaneScenario):
@@ -148,9 +150,15 @@ class CutOut(_lane.LaneScenario):
         ctl = active & (crash_front | watch_stopped)
         seen = Seen(x_m=x, y_m=y, v_mps=o_front.cut_vx_mps, crash_front=crash_front,
                     first_watch=ctl & watch_stopped & ~w.watched,
-                    front_gap_m=lon_gap_m(o_front))
+                    front_gap_m=lon_gap_m(o_front), front=o_front, stopped=o_stopped)
         return Scene(obs=o, active=active, controlled=ctl, valid=active,
                      ends=carry.ego_v_mps == 0, ttc_s=None, extra=seen)
+
+    def watched(self, scene):
+        # the car moving out once it has crashed into the stopped one, else the stopped car
+        # (as JRC-FSM's loop picks them); perceived with latency, each along its own track
+        return (scene.extra.front, scene.extra.stopped), jnp.where(
+            scene.extra.crash_front, 0, 1).astype(jnp.int32)
 
     def advance(self, c: CutOutCases, carry, scene, hit, k, lead, model):
         w, seen = carry.world, scene.extra
