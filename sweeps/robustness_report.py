@@ -44,7 +44,8 @@ def matched(draws: int, seed: int) -> pd.DataFrame:
                 res = jaxcutin.sweep(models="DBN", perception=p, draws=draws, seed=seed,
                                      params={"DBN": params})
                 n, k = len(res), int(res["crash"].sum())
-                lo, hi = stats.wilson(k, n)
+                lo, hi = stats.wilson_clustered(
+                    res["crash"].to_numpy(), res.groupby(rob.KEYS, sort=False).ngroup())
                 rows.append({"kind": kind, "level": level, "filter_sigmas": label,
                              "cases": n, "crash_pct": 100 * k / n, "ci_low": 100 * lo,
                              "ci_high": 100 * hi,
@@ -60,9 +61,11 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "docs" / "robustness"))
+    ap.add_argument("--matched-only", action="store_true",
+                    help="only docs/robustness/dbn_matched.csv")
     a = ap.parse_args()
     out = Path(a.out)
-    for kind, levels in LEVELS.items():
+    for kind, levels in ({} if a.matched_only else LEVELS).items():
         t = time.perf_counter()
         curve, versus = rob.robustness(kind, levels, a.draws, "all", None, a.seed, "both",
                                        progress=print, bar=False)

@@ -33,6 +33,7 @@ def _bits_equal(a: pd.DataFrame, b: pd.DataFrame, cols) -> None:
             assert (x == y).all(), c
 
 
+@pytest.mark.slow
 def test_all_zero_is_todays_sweep_bit_for_bit():
     base = jaxcutin.sweep(cases=CASES)
     zero = jaxcutin.sweep(cases=CASES, perception=Perception(), seed=9)
@@ -43,7 +44,8 @@ def test_all_zero_is_todays_sweep_bit_for_bit():
     _bits_equal(base, short, base.columns)
 
 
-@pytest.mark.parametrize("scenario", ["cut_in", "cut_out", "car_following"])
+@pytest.mark.parametrize("scenario", [pytest.param("cut_in", marks=pytest.mark.slow),
+                                      "cut_out", "car_following"])
 def test_the_true_track_is_what_every_models_loop_observes(scenario):
     """The layer's premise: the scenario alone records the watched vehicle bit for bit as
     each model's own loop observes it (while the case runs): a perceived track of zero
@@ -99,6 +101,7 @@ def test_every_model_sees_the_same_perceived_trajectory_and_reruns_are_identical
     assert not np.allclose(draw1["perceived_cut_y_m"], first["perceived_cut_y_m"])
 
 
+@pytest.mark.slow
 def test_a_cases_noise_is_its_own_whatever_its_row_or_batch():
     """The same case in another row, among other cases, or in a batch whose scan is longer
     (a larger lateral speed lengthens the lead-in) perceives the same."""
@@ -118,6 +121,7 @@ def test_a_cases_noise_is_its_own_whatever_its_row_or_batch():
     _bits_equal(single, got, ["crash", "min_ttc", "peak_decel_mps2", "le_restarts"])
 
 
+@pytest.mark.slow
 def test_the_noise_has_the_asked_spread():
     p = Perception(pos_sigma_m=0.3, speed_sigma_mps=0.5)
     t = _trace("CC_human_driver", perception=p, protocol="full")
@@ -153,6 +157,7 @@ def test_poisson_latency_has_the_asked_mean():
     assert (per_case.nunique() == 1).all() and per_case.first().nunique() > 1
 
 
+@pytest.mark.slow
 def test_float32_runs_see_the_same_noise():
     a = _trace("CC_human_driver", perception=Perception(0.2, 0.2))
     b = _trace("CC_human_driver", perception=Perception(0.2, 0.2), dtype="float32")
@@ -162,6 +167,7 @@ def test_float32_runs_see_the_same_noise():
     np.testing.assert_allclose(err32, err64, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_the_dbn_under_noise_counts_its_restarts_and_never_gives_nan():
     res = jaxcutin.sweep(models="DBN", cases=CASES, perception=NOISY, draws=2)
     assert (res["le_restarts"] >= 0).all() and res["le_restarts"].sum() > 0
@@ -176,6 +182,7 @@ def test_the_dbn_under_noise_counts_its_restarts_and_never_gives_nan():
     assert matched["le_restarts"].sum() < res["le_restarts"].sum()
 
 
+@pytest.mark.slow
 def test_the_lane_scenarios_take_perception_too():
     for scenario in ("cut_out", "car_following"):
         scn = scenarios.get(scenario)
