@@ -128,7 +128,7 @@ def test_jit_equals_no_jit(model):
     jitted = engine.run(scn, m, cases)
     params = engine.broadcast_params(m.params_cls(), cases.n)
     with jax.disable_jit():
-        plain = engine._run(scn, m, scn.static(cases), False, None, params, cases)
+        plain = engine._run(scn, m, scn.static(cases), False, params, cases)
     assert jitted.keys() == plain.keys()
     for k in jitted:
         np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(plain[k]))

@@ -228,15 +228,33 @@ def test_bad_perception_settings_are_refused(kw, msg):
         jaxcutin.sweep(cases=CASES, **kw)
 
 
+@pytest.fixture()
+def released():
+    """Compiled programs and samples dropped before and after (both grids, five models,
+    each path: kept, they would add up to the suite's peak memory)."""
+    import gc
+
+    def release():
+        engine._COMPILED.clear()
+        api.release_samples()
+        engine.jax.clear_caches()
+        gc.collect()
+
+    release()
+    yield
+    release()
+
+
 @pytest.mark.slow
-def test_the_perception_path_is_exact_on_both_grids_for_every_model():
-    """Both grids, all five models: a perceived track equal to the truth (zero delay, no
-    noise, read as absolute values through the layer) gives every outcome bit for bit;
-    and an all-zero Perception is today's sweep."""
+def test_the_perception_path_is_exact_on_the_grids_for_every_model(released):
+    """All five models: a perceived track equal to the truth (zero delay, no noise, read
+    as absolute values through the layer) gives every outcome bit for bit (both grids;
+    the DBN, whose per-case filters hold the most memory, on the low grid); and an
+    all-zero Perception is today's sweep on both grids."""
     scn = scenarios.get("cut_in")
-    frame = scn.case_frame("all")
     for name in MODELS:
         m = models.get(name)
+        frame = scn.case_frame("low" if name == "DBN" else "all")
         cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
         static = scn.static(cases)
         tracks, _ = engine.jax.jit(engine.true_tracks, static_argnums=(0, 1))(
@@ -250,6 +268,8 @@ def test_the_perception_path_is_exact_on_both_grids_for_every_model():
         seen = engine.prepare(scn, m, cases, perception=q)()
         for k in exact:
             assert np.asarray(exact[k]).tobytes() == np.asarray(seen[k]).tobytes(), (name, k)
+        del tracks, true, q, exact, seen
+        engine._COMPILED.clear()
     base = jaxcutin.sweep(models=MODELS)
     zero = jaxcutin.sweep(models=MODELS, perception=Perception())
     _bits_equal(base, zero, base.columns)
