@@ -228,10 +228,11 @@ def test_bad_perception_settings_are_refused(kw, msg):
         jaxcutin.sweep(cases=CASES, **kw)
 
 
-@pytest.fixture()
+@pytest.fixture(autouse=True)
 def released():
-    """Compiled programs and samples dropped before and after (both grids, five models,
-    each path: kept, they would add up to the suite's peak memory)."""
+    """Compiled programs and samples dropped before and after each test (the perception
+    paths of five models and three scenarios: kept, they add up to the suite's peak
+    memory, 2.5 GB for this module against 1.3 GB for its largest test)."""
     import gc
 
     def release():
@@ -246,7 +247,7 @@ def released():
 
 
 @pytest.mark.slow
-def test_the_perception_path_is_exact_on_the_grids_for_every_model(released):
+def test_the_perception_path_is_exact_on_the_grids_for_every_model():
     """All five models: a perceived track equal to the truth (zero delay, no noise, read
     as absolute values through the layer) gives every outcome bit for bit (both grids;
     the DBN, whose per-case filters hold the most memory, on the low grid); and an
