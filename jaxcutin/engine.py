@@ -250,7 +250,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
     if model.prepass is not None and pre_at is None:
         track = scn.lateral_track(c, static)
         if q is not None:
-            track = percep.lateral_track(track, q)
+            track = percep.lateral_track(track, *percep.lateral(q))
         pre = model.prepass(params, track)
 
         def pre_at(k):
@@ -463,20 +463,22 @@ def prepasses(scn, model: SafetyModel, static, params, cases, q=None):
     :class:`~jaxcutin.perception.Sample`): arrays ``(n, loop indices)``, in chunks of
     :data:`PREPASS_CHUNK` cases (measured: a noisy draw's filters over both grids 5.5 s
     in chunks of 128, 11.9 s all at once, on a loaded machine)."""
-    def one(p, c, qq):
+    lat, absolute = None, False
+    if q is not None:  # the lateral channels only, cases on the leading axis (lax.map's)
+        lead, main, absolute = percep.lateral(q)
+        lat = jax.tree.map(lambda y: jnp.moveaxis(y, 1, 0), (lead, main))
+
+    def one(p, c, lat_c):
         track = scn.lateral_track(c, static)
-        if qq is not None:
-            track = percep.lateral_track(track, qq)
+        if lat_c is not None:
+            track = percep.lateral_track(track, *lat_c, absolute)
         return model.prepass(p, track)
 
-    if q is not None:  # cases on the leading axis, as lax.map takes them
-        q = jax.tree.map(lambda a, x: jax.tree.map(lambda y: jnp.moveaxis(y, a, 0), x),
-                         percep.Sample.case_axes(), q,
-                         is_leaf=lambda x: x is None or isinstance(x, int))
     n = jax.tree.leaves(cases)[0].shape[0]
     if n > PREPASS_CHUNK:
-        return jax.lax.map(lambda pcq: one(*pcq), (params, cases, q), batch_size=PREPASS_CHUNK)
-    return jax.vmap(one)(params, cases, q)
+        return jax.lax.map(lambda pcl: one(*pcl), (params, cases, lat),
+                           batch_size=PREPASS_CHUNK)
+    return jax.vmap(one)(params, cases, lat)
 
 
 def with_prepass(scn, model: SafetyModel, static, trace: bool, pre):

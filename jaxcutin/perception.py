@@ -325,18 +325,29 @@ def perceive(o, seen, absolute: bool):
     return o._replace(**values)
 
 
-def lateral_track(track, q: Sample):
-    """A pre-pass's lateral track as perceived (one case: ``q``'s leaves ``(steps,)``),
-    with the same operations as the loop's (:func:`perceive`)."""
+LATERAL = (1, 3)  # the channels a pre-pass reads: lateral position and speed
+
+
+def lateral(q: Sample):
+    """``(lead, main, absolute)``: the part of ``q`` a pre-pass reads (its lateral channels,
+    per phase; whether they are perceived values rather than noise)."""
+    return (tuple(q.lead[i] for i in LATERAL), tuple(q.main[i] for i in LATERAL),
+            q.delay_lead is not None)
+
+
+def lateral_track(track, lead, main, absolute: bool):
+    """A pre-pass's lateral track as perceived, from :func:`lateral`'s ``lead, main`` of
+    one case (leaves ``(steps,)``), with the same operations as the loop's
+    (:func:`perceive`)."""
     n = track.y_m.shape[0]
 
-    def channel(i, true):
-        if q.lead[i] is None:
+    def channel(j, true):
+        if lead[j] is None:
             return true
-        v = jnp.concatenate([q.lead[i], q.main[i]])[:n]
-        return v if q.delay_lead is not None else true + v.astype(true.dtype)
+        v = jnp.concatenate([lead[j], main[j]])[:n]
+        return v if absolute else true + v.astype(true.dtype)
 
-    return track._replace(y_m=channel(1, track.y_m), vy_mps=channel(3, track.vy_mps))
+    return track._replace(y_m=channel(0, track.y_m), vy_mps=channel(1, track.vy_mps))
 
 
 _LAST: dict = {}

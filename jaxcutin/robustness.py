@@ -214,8 +214,10 @@ def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
     draws = int(curve["draws"].max())
     grid = {"all": "both grids'", "low": "the low grid's", "high": "the high grid's"}
     fig.suptitle(f"Robustness to {KINDS[kind][1]}: "
-                 f"{grid.get(curve['speed_range'].iloc[0], 'the')} cases x {draws} draws per "
-                 "level (level 0: the exact run), 95 % intervals"
+                 f"{grid.get(curve['speed_range'].iloc[0], 'the')} cases x "
+                 f"{draws} draw{'s' if draws > 1 else ''} per level (level 0"
+                 f"{', and every level of a constant latency' if draws == 1 else ''}: no "
+                 "draw differs), 95 % intervals"
                  + ("; dashed: protocol full" if curve["protocol"].nunique() > 1 else ""))
     path = Path(path)
     tmp = path.with_suffix(".tmp.png")
