@@ -215,9 +215,9 @@ def plot(curve: pd.DataFrame, versus: pd.DataFrame, path: Path) -> Path:
     grid = {"all": "both grids'", "low": "the low grid's", "high": "the high grid's"}
     fig.suptitle(f"Robustness to {KINDS[kind][1]}: "
                  f"{grid.get(curve['speed_range'].iloc[0], 'the')} cases x "
-                 f"{draws} draw{'s' if draws > 1 else ''} per level (level 0"
-                 f"{', and every level of a constant latency' if draws == 1 else ''}: no "
-                 "draw differs), 95 % intervals"
+                 f"{draws} draw{'s' if draws > 1 else ''} per level, 95 % intervals\n(level 0"
+                 f"{' and every level of a constant latency' if draws == 1 else ''}: one "
+                 "draw, as no draw differs)"
                  + ("; dashed: protocol full" if curve["protocol"].nunique() > 1 else ""))
     path = Path(path)
     tmp = path.with_suffix(".tmp.png")
