@@ -92,12 +92,14 @@ def _with_protocol(cases, protocol: str):
 
 def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="float64",
             protocol: str = "jrc", trace: bool = False, min_cases: int = 0,
-            perception: percep.Perception | None = None, seed: int = 0, draw: int = 0):
+            perception: percep.Perception | None = None, seed: int = 0, draw: int = 0,
+            share: bool = True):
     """``(execute, extra)``: the compiled scan of ``model`` over ``frame``'s cases (call
     ``execute()`` for the outcome dict, and rows with ``trace``) and the scenario's extra
     result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`. ``perception``:
     the model reads the other vehicle through it, in draw ``draw`` of ``seed``
-    (:mod:`jaxcutin.perception`; None or all zero: the exact state)."""
+    (:mod:`jaxcutin.perception`; None or all zero: the exact state). ``share=False``: a
+    pre-pass runs per case (cases that share no lateral track; the same numbers)."""
     scn = scenarios.get(scenario)
     m = model_registry.get(model)
     params = m.params_cls() if params is None else params
@@ -113,7 +115,7 @@ def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="
             lambda: engine.perceive(scn, cases, perception, seed, draw, values),
             perception, values, seed, draw, scenario, leaves)
     execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace,
-                             min_cases=min_cases, perception=seen)
+                             share=share, min_cases=min_cases, perception=seen)
     return execute, extra
 
 

@@ -138,6 +138,23 @@ def _cases(lines: pd.DataFrame, idx: np.ndarray, gaps: np.ndarray) -> pd.DataFra
                          "lat_vel": sel["lat_vel"].to_numpy()})
 
 
+def bisect_changes(crash_of: Callable, line: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                   lo_crash: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bisect every bracket ``(lo, hi)`` of gap whose ends differ in crash (``lo_crash``:
+    the outcome at ``lo``), all at once, until each is at most ``tol`` wide (or float64's
+    spacing leaves nothing to halve): ``crash_of(line, gaps)`` runs one batch, ``line``
+    naming each bracket's line. Returns the final ``(lo, hi)``; ``lo`` keeps the outcome
+    ``lo_crash``, ``hi`` the other."""
+    lo, hi = lo.copy(), hi.copy()
+    while line.size and (hi - lo).max() > tol:
+        mid = (lo + hi) / 2
+        if ((mid == lo) | (mid == hi)).all():  # float64's spacing: nothing to halve
+            break
+        same = crash_of(line, mid) == lo_crash
+        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+    return lo, hi
+
+
 def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
              lat_vels: Iterable[float] = np.round(np.arange(0.1, 2.0001, 0.1), 10),
              gap: tuple[float, float] = (1.0, 130.0), tol: float = 0.01,
@@ -182,14 +199,13 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
         lo, hi = gaps[i].copy(), gaps[i + 1].copy()
         lo_crash = crash[line, i]
         size = _batch(max(line.size, int(crash.any(axis=1).sum() + line.size)))
-        while line.size and (hi - lo).max() > tol:
-            mid = (lo + hi) / 2
-            if ((mid == lo) | (mid == hi)).all():  # float64's spacing: nothing to halve
-                break
-            c = _outcomes(name, _cases(lines, line, mid), p, proto, dtype, size)["crash"]
-            sweeps, cases_run = sweeps + 1, cases_run + line.size
-            same = c == lo_crash
-            lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+
+        def crash_of(idx, mid, name=name, p=p, proto=proto, size=size):
+            nonlocal sweeps, cases_run
+            sweeps, cases_run = sweeps + 1, cases_run + idx.size
+            return _outcomes(name, _cases(lines, idx, mid), p, proto, dtype, size)["crash"]
+
+        lo, hi = bisect_changes(crash_of, line, lo, hi, lo_crash, tol)
         # the crash side of each change: its first crash gap (no crash -> crash) or last
         end = np.where(lo_crash, lo, hi)
         ivals = _intervals(crash, gaps, line, i, lo_crash, end)

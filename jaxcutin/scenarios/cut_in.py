@@ -50,7 +50,7 @@ import pandas as pd
 from .. import models as model_registry
 from .. import ops
 from ..engine import Scene, compute_once
-from ..models.base import LateralTrack, Obs, lat_gap_m, py_max
+from ..models.base import LateralTrack, Obs, lat_gap_m, lon_gap_m, py_max
 from .base import Scenario, check_columns
 
 LENGTH_M = 4.3
@@ -214,6 +214,7 @@ def make_cases(df: pd.DataFrame | Mapping[str, np.ndarray], dtype=np.float64) ->
 MAX_TTC_S = 4.0  # TTC cap of the reference's 2-D TTC
 PAST_TTC_S = 10.0  # TTC where the ego is fully past the cut-in car
 LAT_SPEED_FLOOR_MPS = 0.001  # a lateral speed of exactly 0 counts as this
+NO_SEP_M = 1e9  # the danger score before any driven step (finite: smooth runs mix it)
 LEAD_BUCKET = 16  # lead-in lengths are rounded up to this, so few scan lengths get compiled
 
 
@@ -243,6 +244,7 @@ class World(NamedTuple):
     cut_sum_x: jax.Array  # running cumsums of the cut-in car's speeds (main profile)
     cut_sum_y: jax.Array
     crash_type: jax.Array  # 0 none, 1 the ego ahead at the first overlap, 2 behind
+    min_sep_m: jax.Array  # the danger score: min over driven steps of max(lon gap, lat gap)
 
 
 def _reverse_cumsum(terms, count, size):
@@ -317,6 +319,14 @@ def ttc_2d(c: CutInCases, ego_x, ego_v, ego_y, cut_x, cut_y, cut_vy):
     return jnp.maximum(ttc_lon, ttc_lat)
 
 
+def separation_m(o: Obs):
+    """``max(longitudinal gap, lateral gap)`` between the boxes (m): negative exactly where
+    they overlap (the crash test, :func:`~jaxcutin.models.base.overlap`), zero where they
+    touch. Its minimum over a case's driven steps is the rare-event methods' danger score
+    (:mod:`jaxcutin.rare`): a crash is a score below 0."""
+    return jnp.maximum(lon_gap_m(o), lat_gap_m(o))
+
+
 class CutIn(Scenario):
     name = "cut_in"
     case_columns = CASE_COLUMNS
@@ -374,7 +384,7 @@ class CutIn(Scenario):
         ego_x0 = jnp.where(c.lead_len > 0, lead.ego_x_m[0], zero)
         ego_next = jnp.concatenate([lead.ego_x_m[1:], jnp.zeros((1,), zero.dtype)])
         world = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=zero,
-                      crash_type=jnp.array(0, jnp.int32))
+                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero + NO_SEP_M)
         return ego_x0, world, n_lead, LeadSample(lead.cut_x_m, lead.cut_y_m, ego_next)
 
     def observe(self, c: CutInCases, carry, k, lead):
@@ -420,6 +430,8 @@ class CutIn(Scenario):
             cut_sum_x=jnp.where(main, w.cut_sum_x + c.cut_v_mps, w.cut_sum_x),
             cut_sum_y=_next_sum_y(c, w.cut_sum_y, k),
             crash_type=crash_type,
+            min_sep_m=op.where(scene.controlled, jnp.fmin(w.min_sep_m, separation_m(scene.obs)),
+                               w.min_sep_m),
         )
         return world, plan
 
@@ -432,7 +444,7 @@ class CutIn(Scenario):
 
         def at(sum_y, k, lead_k):
             w = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=sum_y,
-                      crash_type=jnp.array(0, jnp.int32))
+                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero)
             _, y, vy = cut_in_state(c, lead_k, w, k)
             return _next_sum_y(c, sum_y, k), (y, vy)
 
@@ -461,7 +473,7 @@ class CutIn(Scenario):
         }
 
     def outcome(self, world: World) -> dict:
-        return {"crash_type": world.crash_type}
+        return {"crash_type": world.crash_type, "min_sep_m": world.min_sep_m}
 
     def trace_frame(self, df: pd.DataFrame) -> pd.DataFrame:
         """Every index the reference's arrays hold (the last sample too, and the plan
