@@ -16,8 +16,9 @@ same trajectory, and levels of one kind share their normal draws). Per model and
 * the DBN's filter restarts per case-draw (``le_restarts``).
 
 ``robustness_vs_cc.csv``: each model's crash rate minus CC_human_driver's at the same
-level, with a paired interval: the normal interval on the per-case-draw differences,
-its standard error clustered by case (:func:`jaxcutin.stats.paired_difference`), and
+level, with a paired interval: a t interval (cases - 1 degrees of freedom) on the
+per-case-draw differences, its standard error clustered by case
+(:func:`jaxcutin.stats.paired_difference`), and
 beside it the half-width two independent samples of the same rates would give.
 """
 

@@ -1,11 +1,13 @@
-"""Intervals for crash rates: Wilson's score interval, and the paired difference of two
-models' rates over the same cases and perception draws."""
+"""Intervals for crash rates: Wilson's score interval, its clustered form (the draws of a
+case are not independent), and the paired difference of two models' rates over the same
+cases and perception draws."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from scipy.special import ndtr, stdtrit
 
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
@@ -23,22 +25,86 @@ def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
     return (lo, hi)
 
 
+def _t_over_z(z: float, k: int) -> float:
+    """The t quantile with ``k - 1`` degrees of freedom at ``z``'s level, over ``z``."""
+    return float(stdtrit(k - 1, ndtr(z))) / z if k > 1 else 1.0
+
+
+def _fill(caps, w, s):
+    """For each total ``s``: ``sum y^2`` and ``sum y w`` of the ``y`` (``0 <= y <= caps``,
+    ``sum y = s``) that fills the clusters in their order, each to its cap."""
+    j = np.minimum(np.searchsorted(np.cumsum(caps), s), caps.size - 1)
+    r = s - (np.cumsum(caps) - caps)[j]  # what the j-th cluster holds
+    return (np.cumsum(caps * caps) - caps * caps)[j] + r * r, \
+        (np.cumsum(caps * w) - caps * w)[j] + r * w[j]
+
+
+def _upper(t, m, z: float) -> float:
+    """The upper end of :func:`wilson_clustered` from the crashes ``t`` and the values
+    ``m`` of each cluster: the largest Kish-Wilson upper end over the data with any of its
+    crashes taken away (see there)."""
+    n, k = float(m.sum()), m.size
+    if t.sum() >= n:
+        return 1.0
+    s = np.arange(int(round(t.sum())) + 1, dtype=np.float64)  # crashes kept
+    # q: the largest sum_c (y_c - m_c p)^2 over the y <= t with sum y = s. Exact for equal
+    # m (fill the most crashed clusters first); with unequal m an upper bound (sum y^2 and
+    # sum y m bounded apart), which keeps the ends monotone
+    by_t = np.argsort(-t, kind="stable")
+    sq, tm = _fill(t[by_t], m[by_t], s)
+    if m.min() < m.max():
+        by_m = np.argsort(m, kind="stable")
+        tm = _fill(t[by_m], m[by_m], s)[1]
+    p = s / n
+    pq = p * (1 - p)
+    q = sq - 2 * p * tm + p * p * float((m * m).sum())
+    n_eff = np.full_like(p, float(k))  # k where deff cannot be estimated (p = 0, k = 1)
+    if k > 1:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            deff = q / pq * (k / (k - 1) * (n - 1) / (n * n))
+            n_eff = np.where(pq > 0, n / (1 + np.maximum(deff - 1, 0) * _t_over_z(z, k) ** 2),
+                             k)
+        n_eff = np.clip(n_eff, k, n)
+    zz = z * z
+    hi = (p + zz / (2 * n_eff) + z * np.sqrt(pq / n_eff + zz / (4 * n_eff * n_eff)))
+    return min(1.0, float((hi / (1 + zz / n_eff)).max()))
+
+
 def wilson_clustered(x, cluster, z: float = Z95) -> tuple[float, float]:
-    """Wilson's interval for the mean of 0/1 outcomes ``x`` that come in clusters (the
-    draws of one case): the effective sample size is ``n / deff``, the design effect
-    ``deff`` the clustered variance of the mean over the independent one (Kish). Identical
-    draws count as one case; independent ones as many."""
+    """Wilson's interval for the mean of 0/1 outcomes ``x`` that come in clusters (``cluster``
+    a label per value; the draws of one case): the crash probability of a case drawn at
+    random, its draws too.
+
+    Wilson's interval on the effective sample size ``n_eff = n / deff`` (Kish), with the
+    design effect ``deff`` the cluster-robust variance of the mean over the binomial one,
+    ``deff = k/(k-1) (n-1)/n^2 sum_c (t_c - m_c p)^2 / (p (1-p))`` (``k`` clusters, cluster
+    ``c`` with ``t_c`` crashes in ``m_c`` values, ``n`` values, ``p`` the crash rate: one
+    value a cluster gives ``deff = 1``, identical draws ``m``). The excess ``deff - 1`` is
+    estimated from ``k`` clusters and is scaled by ``(t_{k-1} / z)^2`` (a t correction of
+    the between-case part). ``n_eff`` lies in ``[k, n]``: it is never more than the values,
+    never fewer than the cases (a mean of ``k`` values in ``[0, 1]`` has at most Wilson's
+    variance on ``k``), and is ``k`` where the design effect cannot be estimated (``p`` 0
+    or 1, one cluster: draws of a case may agree perfectly).
+
+    Monotone ends: adding a crash never lowers either end. Kish's interval alone does not
+    have this (a crash in a clean case is evidence of less clustering and can narrow it), so
+    its upper end is widened the least way that makes it monotone: the largest Kish upper
+    end over the data with any of its crashes taken away (the lower end alike, over the data
+    with any non-crashes made crashes; the least way where every case has as many draws, as
+    in a sweep, a little more otherwise). A consequence (of monotonicity and the ``k`` at 0
+    crashes): the upper end is never below Wilson's at 0 of ``k`` (``z^2 / (k + z^2)``,
+    3.7 % for 100 cases): ``k`` cases cannot rule out unseen cases that crash on every
+    draw. One value a cluster gives :func:`wilson` exactly, identical draws :func:`wilson`
+    on the cases (the draws count once).
+    """
     x = np.asarray(x, np.float64)
-    n = x.size
-    if n == 0:
+    if x.size == 0:
         return (float("nan"), float("nan"))
-    p = float(x.mean())
-    n_eff = float(n)
-    if 0 < p < 1 and n > 1:
-        # against the same small-sample convention: one value a cluster gives deff = 1
-        deff = clustered_se(x, cluster) ** 2 / (p * (1 - p) / (n - 1))
-        n_eff = min(float(n), n / max(deff, 1e-12))
-    return wilson(p * n_eff, n_eff, z)
+    _, inv = np.unique(np.asarray(cluster), return_inverse=True)
+    inv = inv.reshape(-1)
+    m = np.bincount(inv).astype(np.float64)
+    t = np.bincount(inv, weights=x)
+    return (1.0 - _upper(m - t, m, z), _upper(t, m, z))
 
 
 def clustered_se(x, cluster=None) -> float:
@@ -58,19 +124,38 @@ def clustered_se(x, cluster=None) -> float:
 
 
 def paired_difference(a, b, cluster=None, z: float = Z95) -> tuple[float, float, float, float]:
-    """``(mean, low, high, unpaired half-width)`` of ``mean(a - b)`` for paired outcomes
-    (two models on the same cases and draws): a normal interval on the paired
-    differences, its standard error clustered by ``cluster`` (the case of each pair)
-    where given (:func:`clustered_se`).
+    """``(mean, low, high, unpaired half-width)`` of ``mean(a - b)`` for paired 0/1 outcomes
+    (two models on the same cases and draws): a t interval on the paired differences, their
+    standard error clustered by ``cluster`` (the case of each pair; none: every pair its
+    own) (:func:`clustered_se`), the t quantile with ``k - 1`` degrees of freedom (``k``
+    clusters) at ``z``'s level, the ends kept in ``[-1, 1]``.
+
+    Where the spread cannot be estimated the interval claims no certainty: one cluster
+    gives ``(mean, -1, 1, nan)``; clusters that all have the same mean difference ``d``
+    (mostly: no discordant pair) give ``d`` widened by the share of cases that may differ
+    unseen, Wilson's upper end at 0 of ``k`` (``f = z^2 / (k + z^2)``): ``(d - f (1 + d),
+    d + f (1 - d))``.
 
     Pairing removes what the two models share: the last value is the half-width the same
-    two rates would get as independent samples (``z sqrt(se_a^2 + se_b^2)``, clustered
+    two rates would get as independent samples (``t sqrt(se_a^2 + se_b^2)``, clustered
     alike), for comparison.
     """
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.size == 0:
         return (float("nan"),) * 4
-    m = float((a - b).mean())
-    half = z * clustered_se(a - b, cluster)
-    alone = z * math.sqrt(clustered_se(a, cluster) ** 2 + clustered_se(b, cluster) ** 2)
-    return m, m - half, m + half, alone
+    d = a - b
+    m = float(d.mean())
+    labels = np.arange(d.size) if cluster is None else np.asarray(cluster)
+    _, inv = np.unique(labels, return_inverse=True)
+    inv = inv.reshape(-1)
+    k = int(inv.max()) + 1
+    if k < 2:
+        return (m, -1.0, 1.0, float("nan"))
+    q = z * _t_over_z(z, k)
+    alone = q * math.hypot(clustered_se(a, labels), clustered_se(b, labels))
+    means = np.bincount(inv, weights=d) / np.bincount(inv)
+    if np.all(means == means[0]):
+        f = z * z / (k + z * z)
+        return (m, m - f * (1 + m), m + f * (1 - m), alone)
+    half = q * clustered_se(d, labels)
+    return (m, max(-1.0, m - half), min(1.0, m + half), alone)

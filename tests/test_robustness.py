@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.special
 
 import jaxcutin
 from jaxcutin import cli, stats
@@ -18,7 +19,9 @@ def test_paired_interval_by_hand_and_narrower_than_unpaired():
     m, lo, hi, alone = stats.paired_difference(a, b)
     d = a - b
     se = d.std(ddof=1) / np.sqrt(len(d))
-    assert m == pytest.approx(0.25) and hi - m == pytest.approx(stats.Z95 * se)
+    # a t interval on n - 1 degrees of freedom (few pairs: the normal one under-covers)
+    assert m == pytest.approx(0.25) and hi - m == pytest.approx(
+        scipy.special.stdtrit(7, 0.975) * se)
     assert hi - m < alone  # the two agree more often than chance: pairing helps
     # clustered: two identical clusters of 4 give the cluster-robust standard error
     se_c = stats.clustered_se(d, [0, 0, 0, 0, 1, 1, 1, 1])
