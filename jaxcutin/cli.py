@@ -1,5 +1,5 @@
 """``jaxcutin`` command line: ``sweep``, ``one-case``, ``reproduce``, ``tune``, ``boundary``,
-``montecarlo``, ``robustness``.
+``montecarlo``, ``robustness``, ``rare``, ``falsify``.
 
 Arguments are checked (names, ranges, a writable ``--out``) before anything is
 compiled; errors print one line naming the parameter and exit with status 2.
@@ -141,8 +141,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--chunk", type=int, default=100_000,
                    help="cases per chunk (default 100,000; memory grows with it, not --cases)")
     m.add_argument("--distribution", default="uniform",
-                   help="uniform (default: each column uniform in --ranges) or grid (the "
-                        "grids' own cases, uniformly)")
+                   help="uniform (default: each column uniform in --ranges), grid (the "
+                        "grids' own cases, uniformly) or FILE.json (a distribution of "
+                        "traffic's cut-ins: see the README's format; log_f in the chunks)")
     m.add_argument("--ranges", default=None,
                    help="COLUMN=LOW:HIGH,... over the defaults; cut_in: ego_kmh=5:150, "
                         "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5; "
@@ -155,6 +156,61 @@ def _parser() -> argparse.ArgumentParser:
                    help="processes in the run (default 1)")
     m.add_argument("--process-id", type=int, default=0, help="this process, 0 .. N - 1")
     _params_flags(m)
+
+    rr = sub.add_parser("rare", parents=[common],
+                        help="rare crash probabilities under a scenario distribution "
+                             "(cross-entropy importance sampling, line sampling, plain)")
+    rr.add_argument("--distribution", required=True, metavar="FILE.json",
+                    help="the cut-in cases' distribution (see the README's format)")
+    rr.add_argument("--models", default=None,
+                    help="comma-separated model names, or 'all' (default: every cut-in model)")
+    rr.add_argument("--method", default="ce",
+                    help="ce (cross-entropy importance sampling, default), line (line "
+                         "sampling along the gap) or crude (plain sampling)")
+    rr.add_argument("--budget", default="200000", metavar="N",
+                    help="most simulated cases per model, every stage counted (default 200000)")
+    rr.add_argument("--target-rel-err", default="0.1", metavar="R",
+                    help="stop at this relative error (95 %% half-width / 1.96 / p), in (0, 1) "
+                         "(default 0.1)")
+    rr.add_argument("--seed", default="0", metavar="S", help="random seed (default 0)")
+    rr.add_argument("--protocol", default="jrc", help="jrc (default) or full")
+    rr.add_argument("--out", required=True,
+                    help="output folder: new or empty, or a run's own to resume it")
+    rr.add_argument("--level-size", default="2048", metavar="N",
+                    help="cases per cross-entropy level and per batch (default 2048)")
+    rr.add_argument("--rho", default="0.1", help="the levels' elite share, in (0, 0.5) "
+                                                 "(default 0.1)")
+    rr.add_argument("--components", default="1",
+                    help="Gaussian components of the proposal (default 1; more for crash "
+                         "regions apart from each other)")
+    rr.add_argument("--defensive", default="0.1",
+                    help="the distribution's share in the final proposal, in (0, 1) (default "
+                         "0.1: every weight at most 10)")
+    rr.add_argument("--gap-step", default="1.0", metavar="M",
+                    help="line: the scan's step along the gap (default 1 m)")
+    rr.add_argument("--tol", default="0.01", metavar="M",
+                    help="line: each crash interval's ends to this (default 0.01 m)")
+    rr.add_argument("--line-proposal", default="ce",
+                    help="line: draw the other columns from the cross-entropy proposal (ce, "
+                         "default) or from the distribution (nominal)")
+    _params_flags(rr)
+
+    fz = sub.add_parser("falsify", parents=[common],
+                        help="each model's most likely crash under a scenario distribution "
+                             "(gradient search, cross-entropy or random)")
+    fz.add_argument("--distribution", required=True, metavar="FILE.json",
+                    help="the cut-in cases' distribution (see the README's format)")
+    fz.add_argument("--models", default=None,
+                    help="comma-separated model names, or 'all' (default: every cut-in model)")
+    fz.add_argument("--method", default="gradient",
+                    help="gradient (default: through the relaxed simulator), ce or random")
+    fz.add_argument("--budget", default="20000", metavar="N",
+                    help="simulations a model (a relaxed value-and-gradient counts as its "
+                         "measured cost in simulations; default 20000)")
+    fz.add_argument("--seed", default="0", metavar="S", help="random seed (default 0)")
+    fz.add_argument("--protocol", default="jrc", help="jrc (default) or full")
+    fz.add_argument("--out", required=True, help="output folder")
+    _params_flags(fz)
 
     rb = sub.add_parser("robustness", parents=[common],
                         help="crash %, unneeded braking and braking under noise or latency "
@@ -491,6 +547,9 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
         run_settings = dict(scenario=a.scenario, seed=a.seed, models=names, chunk=a.chunk,
                             distribution=a.distribution, ranges=ranges, protocol=a.protocol,
                             params=params)
+        if a.ranges and str(a.distribution).endswith(".json"):
+            raise ValueError("--ranges applies to --distribution uniform; a distribution file "
+                             "bounds its columns itself")
         run = mc.Run(a.cases, **run_settings)
         mc.check_out(a.out, run)
         if a.num_processes < 1 or not 0 <= a.process_id < a.num_processes:
@@ -511,6 +570,94 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
         print(est.to_string(index=False))
     print(f"wrote {a.out}/estimate.csv (Wilson 95 % intervals), chunks/ and manifest.json "
           f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+RARE_FLAGS = {"method": "--method", "budget": "--budget", "target_rel_err": "--target-rel-err",
+              "seed": "--seed", "protocol": "--protocol", "level_size": "--level-size",
+              "rho": "--rho", "components": "--components", "defensive": "--defensive",
+              "gap_step": "--gap-step", "tol": "--tol", "line_proposal": "--line-proposal"}
+RARE_NUMBERS = {"budget": int, "target_rel_err": float, "seed": int, "level_size": int,
+                "rho": float, "components": int, "defensive": float, "gap_step": float,
+                "tol": float}
+
+
+def cmd_rare(a: argparse.Namespace) -> int:
+    from . import distributions as dists
+    from . import rare
+
+    t0 = time.perf_counter()
+    try:
+        values = {}
+        for dest, kind in RARE_NUMBERS.items():
+            raw = getattr(a, dest)
+            try:
+                values[dest] = kind(raw)
+            except ValueError:
+                raise ValueError(f"{dest} must be a {'whole ' if kind is int else ''}number; "
+                                 f"got {raw!r}") from None
+        try:
+            dist = dists.load(a.distribution)
+        except (ValueError, OSError) as e:
+            raise ValueError(f"--distribution {a.distribution}: {e}") from None
+        names = api.scenario_models("cut_in", a.models)
+        params = _model_params(a, names)
+        run_settings = dict(models=names, method=a.method, protocol=a.protocol,
+                            params=params, line_proposal=a.line_proposal, **values)
+        run = rare.Run(dist, **run_settings)
+        rare.check_out(a.out, run)
+    except (ValueError, TypeError) as e:
+        raise UsageError(_flagged(str(e), flags=RARE_FLAGS)) from None
+    _err(f"jaxcutin rare: method {run.method}, models {', '.join(names)}, budget "
+         f"{run.budget:,} simulations a model, target relative error {run.target:g}, seed "
+         f"{run.seed}")
+    est = rare.rare(dist, a.out, progress=_err, **run_settings)
+    with pd.option_context("display.width", 140, "display.float_format", "{:.4g}".format):
+        print(est.to_string(index=False))
+    for row in est.itertuples(index=False):
+        if row.p == 0:
+            print(f"{row.model}: no crash was found; p is 0 with a one-sided 95 % upper "
+                  f"bound of {row.ci_high:.3g}")
+    print(f"wrote {a.out}/estimate.csv, samples/, manifest.json and rare.png "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def cmd_falsify(a: argparse.Namespace) -> int:
+    from . import distributions as dists
+    from . import falsify as fz
+
+    t0 = time.perf_counter()
+    try:
+        values = {}
+        for dest in ("budget", "seed"):
+            try:
+                values[dest] = int(getattr(a, dest))
+            except ValueError:
+                raise ValueError(f"{dest} must be a whole number; got "
+                                 f"{getattr(a, dest)!r}") from None
+        fz.check_args(a.method, values["budget"], values["seed"])
+        try:
+            dist = dists.load(a.distribution)
+        except (ValueError, OSError) as e:
+            raise ValueError(f"--distribution {a.distribution}: {e}") from None
+        names = api.scenario_models("cut_in", a.models)
+        api.check_protocol(a.protocol)
+        params = _model_params(a, names)
+        out = io.check_out_dir(a.out)
+    except (ValueError, TypeError) as e:
+        raise UsageError(_flagged(str(e), flags={"method": "--method", "budget": "--budget",
+                                                 "seed": "--seed"})) from None
+    _err(f"jaxcutin falsify: method {a.method}, models {', '.join(names)}, budget "
+         f"{values['budget']:,} simulations a model, seed {values['seed']}")
+    df = fz.falsify(dist, out, names, a.method, values["budget"], values["seed"], a.protocol,
+                    params, progress=_err)
+    cols = ["model", "found", "simulations_to_first_crash", "simulations", "best_log_density",
+            "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel", "crash_type"]
+    with pd.option_context("display.width", 140, "display.float_format", "{:.4g}".format):
+        print(df[cols].to_string(index=False))
+    print(f"wrote {out}/failures.csv, traces/ and failures.png ({time.perf_counter() - t0:.1f} "
+          f"s); run a failure with: jaxcutin sweep --cases {out}/failures.csv --models ...")
     return 0
 
 
@@ -715,6 +862,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_montecarlo(args)
         if args.command == "robustness":
             return cmd_robustness(args)
+        if args.command == "rare":
+            return cmd_rare(args)
+        if args.command == "falsify":
+            return cmd_falsify(args)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")

@@ -11,7 +11,9 @@ of cases.
 Distributions (cut-in): ``uniform`` samples each column uniformly in its range, the
 cut-in speed below the ego's (uniform between its range's low end and the smaller of
 its high end and the ego speed); ``grid`` samples the two grids' own 29,970 cases
-uniformly (with replacement), so its estimate estimates the grids' crash %.
+uniformly (with replacement), so its estimate estimates the grids' crash %; a
+distribution file (``FILE.json``, :mod:`jaxcutin.distributions`) samples traffic's
+cut-ins as it describes them, and every case carries its exact ``log_f``.
 
 The estimate's interval is Wilson's score interval at 95 % for each model's crash
 probability (binomial: the cases are independent draws).
@@ -80,9 +82,12 @@ def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping,
         raise ValueError(f"cases must be a whole number >= 1; got {cases!r}")
     if not isinstance(chunk, (int, np.integer)) or not 1 <= chunk <= MAX_CHUNK:
         raise ValueError(f"chunk must be a whole number in [1, {MAX_CHUNK:,}]; got {chunk!r}")
-    if distribution not in DISTRIBUTIONS:
-        raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)}; got "
-                         f"{distribution!r}")
+    if distribution not in DISTRIBUTIONS and not _is_file(distribution):
+        raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)} or a "
+                         f"distribution file (.json); got {distribution!r}")
+    if _is_file(distribution) and scenario != "cut_in":
+        raise ValueError("distribution: a distribution file describes cut-in cases; "
+                         f"--scenario {scenario} takes uniform or grid")
     for name, (lo, hi) in ranges.items():
         if name not in scn.case_columns:
             raise ValueError(f"ranges: unknown column {name!r}")
@@ -99,13 +104,25 @@ def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping,
                          "cut-in car is the slower one)")
 
 
-def sample(seed: int, index: int, size: int, distribution: str, ranges: Mapping,
+def _is_file(distribution) -> bool:
+    """A distribution file (:mod:`jaxcutin.distributions`) rather than a box's name."""
+    from . import distributions as dists
+
+    return isinstance(distribution, dists.Distribution) or (
+        isinstance(distribution, (str, Path)) and str(distribution).endswith(".json"))
+
+
+def sample(seed: int, index: int, size: int, distribution, ranges: Mapping,
            grid: pd.DataFrame | None = None, scenario: str = "cut_in") -> pd.DataFrame:
     """Chunk ``index``'s cases (the scenario's case columns; cut-in: ``ego_kmh,
-    cut_in_kmh, long_dist, lat_vel``)."""
+    cut_in_kmh, long_dist, lat_vel``); from a distribution file (a loaded
+    :class:`~jaxcutin.distributions.Distribution`) with each case's ``log_f``."""
     rng = np.random.default_rng([int(seed), int(index)])
     scn = scenarios.get(scenario)
     columns = list(scn.case_columns)
+    if not isinstance(distribution, str):  # a Distribution
+        cases = distribution.sample(rng, size)[columns]
+        return cases.assign(log_f=distribution.log_pdf(cases))
     if distribution == "grid":
         grid = scn.case_frame("all") if grid is None else grid
         pick = rng.integers(0, len(grid), size)
@@ -144,24 +161,37 @@ class Run:
         self.distribution, self.protocol, self.dtype = distribution, protocol, dtype
         self.n_chunks = -(-self.cases // self.chunk)
         self._grid = self.scn.case_frame("all") if distribution == "grid" else None
+        self.dist = None
+        if _is_file(distribution):
+            from . import distributions as dists
+
+            try:
+                self.dist = (distribution if isinstance(distribution, dists.Distribution)
+                             else dists.load(distribution))
+            except (ValueError, OSError) as e:
+                raise ValueError(f"distribution {distribution}: {e}") from None
+            self.distribution = "file"
 
     def settings(self) -> dict:
         """What fixes the results (the manifest's; a rerun must match it)."""
         return {"version": __version__, "scenario": self.scenario, "cases": self.cases,
                 "seed": self.seed,
                 "chunk": self.chunk, "distribution": self.distribution,
-                "ranges": {k: list(v) for k, v in self.ranges.items()},
+                "ranges": ({k: list(v) for k, v in self.ranges.items()} if self.dist is None
+                           else None),
+                **({"distribution_file": self.dist.to_dict()} if self.dist is not None else {}),
                 "models": self.models, "protocol": self.protocol, "dtype": self.dtype,
                 "params": {n: model_params.to_dict(p) for n, p in self.params.items()}}
 
     def chunk_cases(self, index: int) -> pd.DataFrame:
         size = min(self.chunk, self.cases - index * self.chunk)
-        return sample(self.seed, index, size, self.distribution, self.ranges, self._grid,
-                      self.scenario)
+        return sample(self.seed, index, size, self.dist or self.distribution, self.ranges,
+                      self._grid, self.scenario)
 
     def run_chunk(self, index: int) -> pd.DataFrame:
         """Every model's results for chunk ``index`` (the sampled case values included)."""
         frame = self.chunk_cases(index)
+        log_f = frame.pop("log_f") if "log_f" in frame else None
         n = len(frame)
         if self.scenario == "cut_in":
             frame = frame.assign(speed_range="sampled")[["speed_range", *cut_in.CASE_COLUMNS]]
@@ -175,6 +205,8 @@ class Run:
                                                self.protocol))
         res = pd.concat(parts, ignore_index=True)
         res.insert(1, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
+        if log_f is not None:  # each case's exact log-density under the distribution file
+            res["log_f"] = np.tile(log_f.to_numpy(), len(self.models))
         return res
 
     def __iter__(self) -> Iterator[pd.DataFrame]:

@@ -109,10 +109,12 @@ class Smooth:
 
     smooth = True
 
-    def __init__(self, tau: float):
-        if not tau > 0:
-            raise ValueError(f"tau must be > 0 for smooth operations, got {tau!r}")
-        self.tau = float(tau)
+    def __init__(self, tau):
+        if not isinstance(tau, jax.core.Tracer):
+            if not float(tau) > 0:
+                raise ValueError(f"tau must be > 0 for smooth operations, got {tau!r}")
+            tau = float(tau)
+        self.tau = tau  # a number, or a traced value (one program for every temperature)
 
     def gt(self, a, b, scale=1.0):
         return jax.nn.sigmoid((a - b) / (self.tau * scale))
