@@ -190,12 +190,46 @@ def test_cli_bad_input(tmp_path, capsys, monkeypatch, args, flag):
     assert rc == 2 and len(err) == 1 and flag in err[0], err
 
 
-def test_cli_bad_distribution(tmp_path, capsys):
+def _broken(change):
     doc = json.loads(json.dumps(EXAMPLE))
-    doc["columns"]["ego_kmh"]["sd"] = -1
+    change(doc["columns"])
+    return doc
+
+
+@pytest.mark.parametrize("doc, word", [
+    (_broken(lambda c: c["ego_kmh"].update(sd=-1)), "sd"),
+    (_broken(lambda c: c["ego_kmh"].update(dist="gamma")), "gamma"),
+    (_broken(lambda c: c.update(speed_kmh={"dist": "value", "value": 3})), "speed_kmh"),
+    (_broken(lambda c: c["ego_kmh"].pop("mean")), "mean"),
+    (_broken(lambda c: c["lat_vel"].update(low=1.7, high=0.1)), "low"),
+    (_broken(lambda c: c.update(cut_in_kmh={"dist": "uniform", "low": 0, "high": 50})),
+     "cut_in_kmh"),
+    (_broken(lambda c: c["delta_v_kmh"].update(low=0)), "delta_v_kmh"),
+    (_broken(lambda c: c["delta_v_kmh"].update(high=80)), "delta_v_kmh"),
+])
+def test_cli_bad_distribution(tmp_path, capsys, monkeypatch, doc, word):
     path = tmp_path / "d.json"
     path.write_text(json.dumps(doc))
+    monkeypatch.setattr(api, "prepare", lambda *a, **k: pytest.fail("compiled"))
     rc = main(["rare", "--distribution", str(path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and len(err) == 1 and "--distribution" in err[0] and "sd" in err[0]
+    assert rc == 2 and len(err) == 1 and "--distribution" in err[0] and word in err[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_montecarlo_from_a_distribution_file(tmp_path, capsys):
+    """``montecarlo --distribution FILE.json`` samples it, with each case's log_f."""
+    path = tmp_path / "d.json"
+    path.write_text(json.dumps(EXAMPLE))
+    rc = main(["montecarlo", "--cases", "600", "--chunk", "300", "--models", "RSS",
+               "--distribution", str(path), "--out", str(tmp_path / "mc")])
+    assert rc == 0
+    chunk = pd.read_parquet(tmp_path / "mc" / "chunks" / "part-00001.parquet")
+    dist = dists.from_dict(EXAMPLE)
+    np.testing.assert_allclose(chunk["log_f"], dist.log_pdf(chunk[list(dists.CASE_COLUMNS)]))
+    rng = np.random.default_rng([0, 1])  # chunk 1 of seed 0
+    again = dist.sample(rng, 300)
+    np.testing.assert_array_equal(chunk["ego_kmh"], again["ego_kmh"])
+    rc = main(["montecarlo", "--cases", "600", "--models", "RSS", "--distribution", str(path),
+               "--ranges", "ego_kmh=5:100", "--out", str(tmp_path / "mc2")])
+    assert rc == 2 and "--ranges" in capsys.readouterr().err
