@@ -8,6 +8,7 @@ the new one, never half of one.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import tempfile
 from pathlib import Path
@@ -111,3 +112,22 @@ def write_summary(summary: pd.DataFrame, out: Path, scenario: str) -> Path:
             if len(kept):
                 new = pd.concat([kept, new], ignore_index=True)
     return write_csv_atomic(new, path)
+
+
+@functools.cache
+def code_version() -> dict:
+    """What fixes a run's numbers besides its settings: the package's version, a SHA-256
+    of its source files (every ``jaxcutin/**/*.py``, in path order) and JAX's version. A
+    resumable run (Monte Carlo, rare events) records it and refuses to mix its files with
+    those of other code."""
+    import hashlib
+
+    import jax
+
+    from . import __version__
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return {"package": __version__, "code_sha256": h.hexdigest()[:16], "jax": jax.__version__}

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import __version__, api, io, scenarios
+from . import api, io, scenarios
 from . import models as model_registry
 from .models import params as model_params
 from .scenarios import cut_in
@@ -155,7 +155,7 @@ class Run:
         check_args(cases, chunk, distribution, self.ranges, scenario)
         self.models = api.scenario_models(scenario, models)
         api.check_protocol(protocol, scenario)
-        api.check_dtype(dtype)
+        dtype = np.dtype(api.check_dtype(dtype)).name  # a name in the manifest (np.float32 too)
         self.params = api.check_params(self.models, params)
         self.cases, self.seed, self.chunk = int(cases), int(seed), int(chunk)
         self.distribution, self.protocol, self.dtype = distribution, protocol, dtype
@@ -174,7 +174,7 @@ class Run:
 
     def settings(self) -> dict:
         """What fixes the results (the manifest's; a rerun must match it)."""
-        return {"version": __version__, "scenario": self.scenario, "cases": self.cases,
+        return {"version": io.code_version(), "scenario": self.scenario, "cases": self.cases,
                 "seed": self.seed,
                 "chunk": self.chunk, "distribution": self.distribution,
                 "ranges": ({k: list(v) for k, v in self.ranges.items()} if self.dist is None

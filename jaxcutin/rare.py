@@ -71,7 +71,7 @@ import numpy as np
 import pandas as pd
 from scipy.special import logsumexp
 
-from . import __version__, api, io
+from . import api, io
 from . import distributions as dists
 from .models import params as model_params
 from .stats import Z95, wilson
@@ -386,7 +386,7 @@ class Run:
                              "distribution must give long_dist a random family, not a value")
         self.models = api.scenario_models("cut_in", models)
         api.check_protocol(protocol)
-        api.check_dtype(dtype)
+        dtype = np.dtype(api.check_dtype(dtype)).name
         self.params = api.check_params(self.models, params)
         self.method, self.budget, self.target = method, int(budget), float(target_rel_err)
         self.seed, self.protocol, self.dtype = int(seed), protocol, dtype
@@ -399,7 +399,7 @@ class Run:
         keys = ("method", "budget", "target", "seed", "protocol", "dtype", "level_size", "rho",
                 "components", "defensive", "max_levels", "gap_step", "tol", "tail",
                 "line_proposal", "min_hits", "models")
-        return {"version": __version__, "distribution": self.dist.to_dict(),
+        return {"version": io.code_version(), "distribution": self.dist.to_dict(),
                 "params": {n: model_params.to_dict(p) for n, p in self.params.items()},
                 **{k: getattr(self, k) for k in keys}}
 

@@ -49,8 +49,15 @@ def load_avg() -> str:
 
 def reference(out: Path, n: int) -> pd.DataFrame:
     t0 = time.perf_counter()
-    est = mc.montecarlo(n, out / "reference", progress=print, bar=False, models=["FSM", "RSS"],
-                        chunk=100_000, distribution=str(DISTS / "traffic_1e4.json"), seed=11)
+    try:
+        est = mc.montecarlo(n, out / "reference", progress=print, bar=False,
+                            models=["FSM", "RSS"], chunk=100_000,
+                            distribution=str(DISTS / "traffic_1e4.json"), seed=11)
+    except ValueError as e:  # a reference run by other code: its estimate, said so
+        if "version" not in str(e) or not (out / "reference" / "estimate.csv").exists():
+            raise
+        print(f"the reference was run by other code; its estimate is read back ({e})")
+        est = pd.read_csv(out / "reference" / "estimate.csv")
     seconds = time.perf_counter() - t0
     info = out / "reference" / "timing.json"
     if not info.exists():  # the first (complete) run's time: plain sampling's rate

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -82,6 +83,22 @@ def test_other_settings_into_the_same_out_are_refused(tmp_path):
     (tmp_path / "other" / "x.txt").write_text("keep")
     with pytest.raises(ValueError, match="holds no Monte Carlo run"):
         _run(tmp_path / "other", cases=600)
+
+
+def test_chunks_of_other_code_are_refused_and_dtype_objects_recorded(tmp_path):
+    """The manifest records the code (package, a hash of its sources, JAX); a run of other
+    code is refused, not mixed in; a numpy dtype object is recorded by its name."""
+    out = tmp_path / "run"
+    _run(out, cases=600)
+    manifest = json.loads((out / "manifest.json").read_text())
+    version = manifest["settings"]["version"]
+    assert set(version) == {"package", "code_sha256", "jax"}
+    manifest["settings"]["version"]["code_sha256"] = "0" * 16
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="other settings .*version"):
+        _run(out, cases=600)
+    run = mc.Run(600, models=["RSS"], chunk=300, dtype=np.float32)
+    assert json.loads(json.dumps(run.settings()))["dtype"] == "float32"
 
 
 def test_iterator_gives_the_same_chunks(tmp_path):
