@@ -223,6 +223,7 @@ def draw(space: Space, q: Proposal, rng: np.random.Generator, n: int,
     return x, lf, _log_q(space, q, x, lf)
 
 
+FINAL_WIDEN = 2.0  # the estimate's proposal: the last fit's covariance doubled (eigenvalues <= 1)
 MEAN_MAX = 5.0  # the largest |mean| of a proposal's component, in normal scores
 MIN_FIT_ESS = 10  # the elites' weights are tempered to at least this Kish size for a fit
 
@@ -360,7 +361,8 @@ class Run:
                  params: Mapping | None = None, dtype: str = "float64", level_size: int = 2048,
                  rho: float = 0.1, components: int = 1, defensive: float = 0.1,
                  max_levels: int = 25, gap_step: float = 1.0, tol: float = 0.01,
-                 tail: float = 1e-7, line_proposal: str = "ce", min_hits: int = 30):
+                 tail: float = 1e-7, line_proposal: str = "ce", min_hits: int = 30,
+                 min_batches: int = 4):
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
         _check_int("budget", budget, 1, 10**12)
@@ -369,6 +371,7 @@ class Run:
         _check_int("components", components, 1, 16)
         _check_int("max_levels", max_levels, 1, 200)
         _check_int("min_hits", min_hits, 1, 10**6)
+        _check_int("min_batches", min_batches, 1, 10**6)
         _check_open("target_rel_err", target_rel_err, 0.0, 1.0)
         _check_open("rho", rho, 0.0, 0.5)
         _check_open("defensive", defensive, 0.0, 1.0)
@@ -394,11 +397,12 @@ class Run:
         self.defensive, self.max_levels = float(defensive), int(max_levels)
         self.gap_step, self.tol, self.tail = float(gap_step), float(tol), float(tail)
         self.line_proposal, self.min_hits = line_proposal, int(min_hits)
+        self.min_batches = int(min_batches)
 
     def settings(self) -> dict:
         keys = ("method", "budget", "target", "seed", "protocol", "dtype", "level_size", "rho",
                 "components", "defensive", "max_levels", "gap_step", "tol", "tail",
-                "line_proposal", "min_hits", "models")
+                "line_proposal", "min_hits", "min_batches", "models")
         return {"version": io.code_version(), "distribution": self.dist.to_dict(),
                 "params": {n: model_params.to_dict(p) for n, p in self.params.items()},
                 **{k: getattr(self, k) for k in keys}}
@@ -552,6 +556,9 @@ def levels(m: _Model, space: Space | None = None) -> tuple[Proposal, list[dict]]
         beta = temper(w_fit, min(MIN_FIT_ESS, len(w_fit) / 2) if final else len(w_fit) / 2)
         q = fit_mixture(z_fit, np.exp(beta * (w_fit - w_fit.max())), run.components,
                         _rng(run, m.index, "level", 10_000 + t))
+        if final:  # the estimate's proposal a little wider than its fit (its edges)
+            q = Proposal(q.weights, q.means,
+                         np.stack([_floor(c * FINAL_WIDEN, 0.1) for c in q.covs]))
         q = Proposal(q.weights, q.means, q.covs, run.defensive, space.names)
         rows.append({"model": m.name, "level": t, "rho": rho, "gamma_m": max(gamma, 0.0),
                      "cases": len(frame), "elite": len(w_fit), "crashes": int(crash.sum()),
@@ -590,7 +597,11 @@ def importance(m: _Model, q: Proposal) -> dict:
         m.simulations += len(frame)
         t.add(frame["weight"].to_numpy() * frame["crash"].to_numpy(float))
         i += 1
-        if t.hits >= run.min_hits and t.rel_err <= run.target:
+        # at least min_batches batches before the error may stop it: an estimate that
+        # happens to lack its large weights also looks precise, so stopping on the first
+        # precise-looking batch biases low (measured on FSM, 20 seeds: 0.92 +- 0.02 of the
+        # plain-sampling reference after one batch of 1,024; 0.97 +- 0.02 after eight)
+        if i >= run.min_batches and t.hits >= run.min_hits and t.rel_err <= run.target:
             break
     lo, hi = t.interval(1.0 / q.defensive)
     return {"p": t.p, "ci_low": lo, "ci_high": hi, "rel_err": t.rel_err, "ess": t.ess,
@@ -820,7 +831,9 @@ def figure(folder: Path, run: Run, est: pd.DataFrame) -> Path | None:
     from .figures import _plt, _save
 
     names = list(run.dist.variables)
-    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]][:3]
+    # the speed difference, gap and lateral speed carry the rarity: their pairs first
+    keys = [v for v in names if v != "ego_kmh"] if len(names) > 3 else names
+    pairs = [(a, b) for i, a in enumerate(keys) for b in keys[i + 1:]][:3]
     if not pairs:
         return None
     plt = _plt()
@@ -844,10 +857,10 @@ def figure(folder: Path, run: Run, est: pd.DataFrame) -> Path | None:
                 ax.pcolormesh(xe, ye, np.log10(h.T / h.sum()), cmap="Greys", shading="auto",
                               vmin=-7, vmax=-1)
             if x is not None and run.method != "crude":
-                hq, _, _ = np.histogram2d(x[:, ia], x[:, ib], bins=[xe, ye])
+                hq, xq, yq = np.histogram2d(x[:, ia], x[:, ib], bins=[xe[::3], ye[::3]])
                 lv = np.unique(np.quantile(hq[hq > 0], [0.5, 0.9])) if hq.max() > 0 else []
                 if len(lv):
-                    ax.contour((xe[1:] + xe[:-1]) / 2, (ye[1:] + ye[:-1]) / 2, hq.T,
+                    ax.contour((xq[1:] + xq[:-1]) / 2, (yq[1:] + yq[:-1]) / 2, hq.T,
                                levels=lv, colors="tab:blue", linewidths=1)
             if crash is not None and crash.any():
                 ax.scatter(x[crash, ia], x[crash, ib], s=4, c="tab:red", alpha=0.5,

@@ -98,7 +98,12 @@ def main() -> None:
     ap.add_argument("--phases", default="reference,ce,seeds,line,mild,dbn")
     ap.add_argument("--reference-cases", type=int, default=10_000_000)
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--tables-only", action="store_true",
+                    help="rewrite docs/rare/bench.md from docs/rare/bench.csv, run nothing")
     a = ap.parse_args()
+    if a.tables_only:
+        (DOCS / "bench.md").write_text(markdown(pd.read_csv(DOCS / "bench.csv")))
+        return
     out = Path(a.out)
     phases = a.phases.split(",")
     rows = []
@@ -150,25 +155,28 @@ def main() -> None:
 
 
 def markdown(df: pd.DataFrame) -> str:
-    cols = ["distribution", "model", "method", "p", "ci_low", "ci_high", "rel_err",
-            "simulations", "seconds", "diff_in_se", "fraction_of_plain", "vr_per_simulation",
-            "vr_per_second", "ess", "max_weight_share"]
-    cols = [c for c in cols if c in df]
+    """The README's table: one row per estimate, at most 9 columns."""
+    def g(v, spec=".3g"):
+        return "" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
-    def fmt(v, c):
-        if isinstance(v, str):
-            return v
-        if v is None or (isinstance(v, float) and math.isnan(v)):
-            return ""
-        if c in ("simulations",):
-            return f"{v:,.0f}"
-        if c in ("seconds",):
-            return f"{v:.1f}"
-        return f"{v:.3g}"
-
-    lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    lines = ["| distribution, model | method | p (95 % interval) | rel. error | simulations "
+             "(seconds) | vs reference (SE) | share of plain's cost | variance reduction "
+             "per simulation / per second | ESS, largest weight's share |",
+             "|" + " --- |" * 9]
     for _, r in df.iterrows():
-        lines.append("| " + " | ".join(fmt(r.get(c), c) for c in cols) + " |")
+        ci = (f" [{g(r.get('ci_low'))}, {g(r.get('ci_high'))}]"
+              if not pd.isna(r.get("ci_low", float("nan"))) else "")
+        vr = (f"{g(r.get('vr_per_simulation'))} / {g(r.get('vr_per_second'))}"
+              if not pd.isna(r.get("vr_per_simulation", float("nan"))) else "")
+        ess = (f"{g(r.get('ess'), '.0f')}, {g(r.get('max_weight_share'), '.2g')}"
+               if not pd.isna(r.get("ess", float("nan"))) else "")
+        vs = g(r.get("diff_in_se"), "+.2f")
+        if vs and r.get("against") == "ce":
+            vs += " (vs ce)"
+        lines.append(f"| {r['distribution']}, {r['model']} | {r['method']} | "
+                     f"{g(r['p'])}{ci} | {g(r['rel_err'], '.3f')} | "
+                     f"{r['simulations']:,.0f} ({r['seconds']:.1f} s) | {vs} | "
+                     f"{g(r.get('fraction_of_plain'), '.2g')} | {vr} | {ess} |")
     return "\n".join(lines) + "\n"
 
 
