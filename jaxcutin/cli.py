@@ -618,7 +618,11 @@ def cmd_rare(a: argparse.Namespace) -> int:
         if row.p == 0:
             print(f"{row.model}: no crash was found; p is 0 with a one-sided 95 % upper "
                   f"bound of {row.ci_high:.3g}")
-    print(f"wrote {a.out}/estimate.csv, samples/, manifest.json and rare.png "
+        elif row.p != row.p:  # NaN
+            print(f"{row.model}: the budget ended before the estimate's stage: no estimate "
+                  "(a larger --budget or a smaller --level-size)")
+    where = "lines/" if run.method == "line" else "samples/"
+    print(f"wrote {a.out}/estimate.csv, {where}, manifest.json and rare.png "
           f"({time.perf_counter() - t0:.1f} s)")
     return 0
 
@@ -656,8 +660,9 @@ def cmd_falsify(a: argparse.Namespace) -> int:
             "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel", "crash_type"]
     with pd.option_context("display.width", 140, "display.float_format", "{:.4g}".format):
         print(df[cols].to_string(index=False))
-    print(f"wrote {out}/failures.csv, traces/ and failures.png ({time.perf_counter() - t0:.1f} "
-          f"s); run a failure with: jaxcutin sweep --cases {out}/failures.csv --models ...")
+    print(f"wrote {out}/failures.csv, cases.csv, traces/ and failures.png "
+          f"({time.perf_counter() - t0:.1f} s); run the failures with: jaxcutin sweep "
+          f"--cases {out}/cases.csv --models ...")
     return 0
 
 

@@ -203,16 +203,21 @@ def search_gradient(tr: Tracker, space: rare.Space, name: str, params, protocol:
     cases = cases_of(z)
     relaxed(cases, taus[0])  # compiles
     tr.run(cases)  # compiles, and confirms the starts
+    # the exact simulator timed on a whole batch of its program (the starts repeated), per
+    # case: a batch of fewer cases is padded to it and would flatter the relaxed one
+    full = pd.concat([cases] * -(-tr.sim.batch // len(cases)), ignore_index=True)
+    full = full.iloc[:tr.sim.batch]
     t_rel, t_exact = [], []
     for _ in range(3):  # medians: the machine is shared
         t0 = time.perf_counter()
         relaxed(cases, taus[0])
         t1 = time.perf_counter()
-        tr.sim(cases)
-        t_rel.append(t1 - t0)
-        t_exact.append(time.perf_counter() - t1)
+        tr.sim(full)
+        t_rel.append((t1 - t0) / len(cases))
+        t_exact.append((time.perf_counter() - t1) / len(full))
     factor = max(float(np.median(t_rel) / np.median(t_exact)), 1.0)
-    tr.charge(factor * len(cases) + 3 * len(cases) * (factor + 1))  # the timing runs count
+    # the timing runs count too
+    tr.charge(factor * len(cases) + 3 * (len(cases) * factor + len(full)))
     how = ("relaxed, tau " + "/".join(f"{t:g}" for t in taus) if smooth
            else "FSM: the exact simulator differentiated, its decisions held")
     say(f"{name}: a relaxed value-and-gradient costs {factor:.1f} exact simulations ({how})")
@@ -317,7 +322,8 @@ def falsify(distribution, out=None, models=None, method: str = "gradient",
             progress: Callable[[str], None] | None = None,
             gradient: Gradient | None = None) -> pd.DataFrame:
     """Each model's most likely crash found by ``method`` within ``budget`` simulations
-    (one row a model, :data:`COLUMNS`). With ``out``: ``failures.csv``, a trace per failure
+    (one row a model, :data:`COLUMNS`). With ``out``: ``failures.csv``, ``cases.csv`` (the
+    failures found, as cases for ``sweep --cases``), a trace per failure
     (``traces/{model}.csv``) and ``failures.png``."""
     check_args(method, budget, seed)
     dist = (distribution if isinstance(distribution, dists.Distribution)
@@ -354,7 +360,7 @@ def falsify(distribution, out=None, models=None, method: str = "gradient",
                "crash_type": 0, "seconds": time.perf_counter() - t0, **extra}
         if best is not None:
             one = api.sweep(models=[name], cases=pd.DataFrame([best[1]])[
-                list(dists.CASE_COLUMNS)], protocol=protocol)
+                list(dists.CASE_COLUMNS)], protocol=protocol, params={name: all_params[name]})
             row["crash_type"] = int(one["crash_type"].iloc[0])
             found[name] = best[1]
         rows.append(row)
@@ -364,9 +370,11 @@ def falsify(distribution, out=None, models=None, method: str = "gradient",
     df = pd.DataFrame(rows)[list(COLUMNS)]
     if folder is not None:
         io.write_csv_atomic(df, folder / "failures.csv")
+        # the failures found, as cases for `sweep --cases` and `one-case`
+        io.write_csv_atomic(df[df["found"]][list(dists.CASE_COLUMNS)], folder / "cases.csv")
         for name, case in found.items():
             steps, _ = api.trace(name, case["ego_kmh"], case["cut_in_kmh"], case["long_dist"],
-                                 case["lat_vel"], protocol=protocol)
+                                 case["lat_vel"], params=all_params[name], protocol=protocol)
             io.write_csv_atomic(steps, folder / "traces" / f"{name}.csv")
         figure(df, dist, folder / "failures.png")
     return df

@@ -90,9 +90,10 @@ def test_line_exact_along_the_gap(dist):
     e = _run(dist, event, method="line", seed=2, gap_step=0.5, tol=0.001)
     assert abs(e["p"] - event.p) <= 3 * e["rel_err"] * e["p"] + e["bias_bound"]
     assert e["converged"]
+    # lines drawn from the distribution itself: far worse where the rarity is not the gap's
     nominal = _run(dist, event, method="line", seed=2, gap_step=0.5, tol=0.001,
-                   line_proposal="nominal", budget=40_000)
-    assert abs(nominal["p"] - event.p) <= 3 * nominal["rel_err"] * nominal["p"] + 1e-9
+                   line_proposal="nominal", budget=e["simulations"])
+    assert nominal["rel_err"] > 2 * e["rel_err"]
 
 
 def test_no_crash_reports_an_upper_bound(dist):
@@ -233,3 +234,51 @@ def test_montecarlo_from_a_distribution_file(tmp_path, capsys):
     rc = main(["montecarlo", "--cases", "600", "--models", "RSS", "--distribution", str(path),
                "--ranges", "ego_kmh=5:100", "--out", str(tmp_path / "mc2")])
     assert rc == 2 and "--ranges" in capsys.readouterr().err
+
+
+class GapBelow:
+    """A synthetic crash: the gap below ``g`` m (score ``gap - g``, floored at ``floor``)."""
+
+    def __init__(self, g, floor=-np.inf):
+        self.g, self.floor, self.simulations = g, floor, 0
+
+    def __call__(self, cases):
+        s = np.maximum(cases["long_dist"].to_numpy() - self.g, self.floor)
+        self.simulations += len(cases)
+        return s < 0, s
+
+
+def test_line_with_a_narrow_gap_distribution(tmp_path):
+    """All of a line's gap mass between two scanned gaps is still simulated (was a line
+    mass of 0 and an endless loop)."""
+    doc = json.loads(json.dumps(EXAMPLE))
+    doc["columns"]["long_dist"] = {"dist": "normal", "mean": 20.4, "sd": 0.05, "low": 20,
+                                   "high": 21}
+    dist = dists.from_dict(doc)
+    e = _run(dist, GapBelow(25.0), method="line", budget=5000, line_proposal="nominal")
+    assert e["p"] == pytest.approx(1.0) and e["simulations"] <= 5000
+
+
+def test_budgets_are_kept(dist):
+    """The levels leave the estimate its share (a small budget still estimates), and line
+    sampling sizes its batches by what is left."""
+    e = _run(dist, HalfSpace(dist, [0.0, 1.0, 0.0, 0.0], 2.0), budget=3000)
+    assert np.isfinite(e["p"]) and e["simulations"] <= 3000
+    ln = _run(dist, HalfSpace(dist, [0.3, 0.6, -0.7, 0.2], 3.0), method="line", budget=2000)
+    assert np.isfinite(ln["p"]) and ln["simulations"] <= 2000 * 1.1  # one batch's guess over
+
+
+def test_scores_that_touch_but_never_cross():
+    """Scores that reach 0 (touching, no crash) do not end the levels on an empty set."""
+    dist = dists.from_dict(EXAMPLE)
+    e = _run(dist, GapBelow(40.0, floor=0.0), budget=8000, max_levels=4)
+    assert e["p"] == 0 and e["ci_high"] > 0
+
+
+def test_line_needs_another_random_column():
+    doc = {"scenario": "cut_in", "columns": {
+        "ego_kmh": {"dist": "value", "value": 100}, "cut_in_kmh": {"dist": "value", "value": 60},
+        "long_dist": {"dist": "uniform", "low": 1, "high": 50},
+        "lat_vel": {"dist": "value", "value": 1.0}}}
+    with pytest.raises(ValueError, match="use ce or crude"):
+        rare.Run(dists.from_dict(doc), models=["FSM"], method="line")
