@@ -52,6 +52,7 @@ COLUMNS = ("model", "method", "seed", "found", "simulations_to_first_crash", "si
 
 
 TOP = 8  # crashes kept for the gradient search's last, exact climb
+_FACTOR: dict = {}  # a relaxed value-and-gradient's cost in exact simulations, measured
 
 
 class Tracker:
@@ -161,13 +162,13 @@ def _integers(cases: pd.DataFrame):
 class Gradient:
     """The gradient search's settings."""
 
-    starts: int = 64
+    starts: int = 16  # few: a relaxed batch costs 10 to 30 exact simulations a case here
     steps: int = 0  # 0: as many as the budget allows (a tenth kept for the exact climb)
     lr: float = 0.15
     lam: float = 2.0  # nats per metre of score at the start; doubles every steps / 6
     margin_m: float = 0.05
     taus: tuple = (0.3, 0.1, 0.03, 0.0)  # annealed over the steps (FSM: 0 throughout)
-    confirm_every: int = 5
+    confirm_every: int = 2
 
 
 def search_gradient(tr: Tracker, space: rare.Space, name: str, params, protocol: str,
@@ -199,25 +200,28 @@ def search_gradient(tr: Tracker, space: rare.Space, name: str, params, protocol:
                                 m, static, bool(tau))
         return np.asarray(score), np.asarray(gx)
 
-    # the cost of a relaxed value-and-gradient in exact simulations, per case
+    # the cost of a relaxed value-and-gradient in exact simulations, per case: measured
+    # once a process (a property of the machine and the model, not of the search: the
+    # timing runs are not counted; every relaxed evaluation of the search is)
     cases = cases_of(z)
-    relaxed(cases, taus[0])  # compiles
-    tr.run(cases)  # compiles, and confirms the starts
-    # the exact simulator timed on a whole batch of its program (the starts repeated), per
-    # case: a batch of fewer cases is padded to it and would flatter the relaxed one
-    full = pd.concat([cases] * -(-tr.sim.batch // len(cases)), ignore_index=True)
-    full = full.iloc[:tr.sim.batch]
-    t_rel, t_exact = [], []
-    for _ in range(3):  # medians: the machine is shared
-        t0 = time.perf_counter()
-        relaxed(cases, taus[0])
-        t1 = time.perf_counter()
-        tr.sim(full)
-        t_rel.append((t1 - t0) / len(cases))
-        t_exact.append((time.perf_counter() - t1) / len(full))
-    factor = max(float(np.median(t_rel) / np.median(t_exact)), 1.0)
-    # the timing runs count too
-    tr.charge(factor * len(cases) + 3 * (len(cases) * factor + len(full)))
+    tr.run(cases)  # confirms the starts (counted)
+    key = (name, protocol, g.starts, smooth, static)
+    if key not in _FACTOR:
+        relaxed(cases, taus[0])  # compiles
+        # the exact simulator timed on a whole batch of its program (the starts repeated),
+        # per case: a batch of fewer cases is padded to it and would flatter the relaxed one
+        full = pd.concat([cases] * -(-tr.sim.batch // len(cases)), ignore_index=True)
+        full = full.iloc[:tr.sim.batch]
+        t_rel, t_exact = [], []
+        for _ in range(3):  # medians: the machine is shared
+            t0 = time.perf_counter()
+            relaxed(cases, taus[0])
+            t1 = time.perf_counter()
+            tr.sim(full)
+            t_rel.append((t1 - t0) / len(cases))
+            t_exact.append((time.perf_counter() - t1) / len(full))
+        _FACTOR[key] = max(float(np.median(t_rel) / np.median(t_exact)), 1.0)
+    factor = _FACTOR[key]
     how = ("relaxed, tau " + "/".join(f"{t:g}" for t in taus) if smooth
            else "FSM: the exact simulator differentiated, its decisions held")
     say(f"{name}: a relaxed value-and-gradient costs {factor:.1f} exact simulations ({how})")
@@ -233,8 +237,7 @@ def search_gradient(tr: Tracker, space: rare.Space, name: str, params, protocol:
     while tr.simulations + factor * g.starts <= budget - reserve and step < n_steps:
         tau = taus[min(step * len(taus) // n_steps, len(taus) - 1)]
         cases = cases_of(z)
-        if step:  # step 0's gradient was the timing run's
-            tr.charge(factor * g.starts)
+        tr.charge(factor * g.starts)
         score, gx = relaxed(cases, tau)
         x = space.x(z)
         dxdz = np.stack([np.exp(rare.LOG_PHI0 - 0.5 * z[:, j] ** 2 - mm.logpdf(x[:, j]))

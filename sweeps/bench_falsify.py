@@ -31,17 +31,28 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--budget", type=int, default=20_000)
     ap.add_argument("--random-budget", type=int, default=200_000)
+    ap.add_argument("--methods", default="random,gradient,ce",
+                    help="the searches to run; the others' rows are kept from falsify.csv")
     a = ap.parse_args()
     models = a.models.split(",")
+    methods = a.methods.split(",")
     print("load average at the start:", " / ".join(f"{x:.2f}" for x in os.getloadavg()))
     runs = []
+    if (DOCS / "falsify.csv").exists() and len(methods) < 3:
+        kept = pd.read_csv(DOCS / "falsify.csv")
+        runs.append(kept[~kept["method"].isin(methods)])
     for method, budget in (("random", a.random_budget), ("gradient", a.budget),
                            ("ce", a.budget)):
+        if method not in methods:
+            continue
         for seed in range(a.seeds):
             df = falsify.falsify(str(DIST), models=models, method=method, budget=budget,
                                  seed=seed, progress=print)
             runs.append(df.assign(budget=budget))
     df = pd.concat(runs, ignore_index=True)
+    order = {"random": 0, "gradient": 1, "ce": 2}
+    df = df.sort_values(["method", "seed"], key=lambda c: c.map(order) if c.name == "method"
+                        else c, kind="stable").reset_index(drop=True)
     DOCS.mkdir(parents=True, exist_ok=True)
     df.to_csv(DOCS / "falsify.csv", index=False)
     g = df.groupby(["model", "method"], sort=False)
