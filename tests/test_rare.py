@@ -145,7 +145,8 @@ def test_proposal_density_is_normalised(dist):
     assert w.max() <= 1 / 0.2 + 1e-9  # the defensive share bounds every weight
 
 
-def test_score_is_the_crash_flag(low_grid_frame=None):
+@pytest.mark.slow  # compiles every model twice
+def test_score_is_the_crash_flag():
     """The danger score is below 0 exactly where the simulator crashes, every model."""
     frame = api.case_frame("low").iloc[::7].reset_index(drop=True)
     for model in api.scenario_models("cut_in", "all"):

@@ -59,6 +59,7 @@ def test_wilson_covers_the_truth(n, p):
     assert NOMINAL[0] <= np.mean((ends[:, 0] <= p) & (p <= ends[:, 1])) <= NOMINAL[1]
 
 
+@pytest.mark.slow  # 2,000 simulated data sets a regime
 @pytest.mark.parametrize("k, m, p, rho, identical", [
     (100, 10, 0.2, 0.0, False),   # independent draws
     (100, 10, 0.2, 0.1, False),   # partly correlated
@@ -73,6 +74,7 @@ def test_clustered_wilson_covers_the_truth(k, m, p, rho, identical):
     assert NOMINAL[0] <= cov <= NOMINAL[1], cov
 
 
+@pytest.mark.slow  # 2,000 simulated data sets a regime
 @pytest.mark.parametrize("k, m, p, rho", [
     (100, 10, 0.02, 0.05),  # rare: the truth is below the upper end's floor (3.7 % at k = 100)
     (10, 20, 0.5, 0.02),    # few clusters, draws almost independent
@@ -134,6 +136,7 @@ def test_clustered_wilson_ends_rise_with_every_crash(k, m):
         assert (np.diff(np.array(ends), axis=0) >= -1e-12).all()
 
 
+@pytest.mark.slow  # 2,000 simulated data sets a regime
 @pytest.mark.parametrize("k, m, p, rho, ratio, shared, identical", [
     (100, 10, 0.3, 0.1, 0.7, 0.8, False),   # correlated models, partly correlated draws
     (100, 10, 0.3, 0.3, 0.7, 0.8, True),    # identical draws
@@ -146,6 +149,7 @@ def test_paired_difference_covers_the_truth(k, m, p, rho, ratio, shared, identic
     assert NOMINAL[0] <= cov <= NOMINAL[1], cov
 
 
+@pytest.mark.slow  # 2,000 simulated data sets a regime
 def test_paired_difference_where_discordance_is_rare_in_few_clusters():
     """Stated bounds, not 93-97 %. With 20 cases and 2 % of pairs discordant the mean
     difference is skewed and the symmetric t interval covers about 92 %. With 10 cases of
