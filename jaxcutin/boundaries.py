@@ -130,7 +130,9 @@ def _batch(n: int) -> int:
     return max(1024, -(-n // 1024) * 1024)
 
 
-def _cases(lines: pd.DataFrame, idx: np.ndarray, gaps: np.ndarray) -> pd.DataFrame:
+def line_cases(lines: pd.DataFrame, idx: np.ndarray, gaps: np.ndarray) -> pd.DataFrame:
+    """The cut-in cases of lines ``idx`` (rows of ``lines``: ego and cut-in speed, lateral
+    speed) at gaps ``gaps``."""
     sel = lines.iloc[idx]
     return pd.DataFrame({"ego_kmh": sel["ego_kmh"].to_numpy(),
                          "cut_in_kmh": sel["cut_in_kmh"].to_numpy(),
@@ -191,7 +193,7 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
     for name, proto in itertools.product(names, protocols):
         p = all_params[name]
         li = np.repeat(np.arange(n_lines), n_coarse)
-        coarse = _outcomes(name, _cases(lines, li, np.tile(gaps, n_lines)), p, proto, dtype)
+        coarse = _outcomes(name, line_cases(lines, li, np.tile(gaps, n_lines)), p, proto, dtype)
         crash = coarse["crash"].reshape(n_lines, n_coarse)
         sweeps, cases_run = sweeps + 1, cases_run + li.size
         # every sign change between neighbouring coarse gaps, bisected together
@@ -203,14 +205,14 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
         def crash_of(idx, mid, name=name, p=p, proto=proto, size=size):
             nonlocal sweeps, cases_run
             sweeps, cases_run = sweeps + 1, cases_run + idx.size
-            return _outcomes(name, _cases(lines, idx, mid), p, proto, dtype, size)["crash"]
+            return _outcomes(name, line_cases(lines, idx, mid), p, proto, dtype, size)["crash"]
 
         lo, hi = bisect_changes(crash_of, line, lo, hi, lo_crash, tol)
         # the crash side of each change: its first crash gap (no crash -> crash) or last
         end = np.where(lo_crash, lo, hi)
         ivals = _intervals(crash, gaps, line, i, lo_crash, end)
         mids = np.array([(a + b) / 2 for _, a, b in ivals])
-        kinds = (_outcomes(name, _cases(lines, np.array([k for k, _, _ in ivals]), mids),
+        kinds = (_outcomes(name, line_cases(lines, np.array([k for k, _, _ in ivals]), mids),
                            p, proto, dtype, size)["crash_type"] if ivals else np.array([]))
         if ivals:
             sweeps, cases_run = sweeps + 1, cases_run + len(ivals)

@@ -131,3 +131,24 @@ def code_version() -> dict:
     for path in sorted(root.rglob("*.py")):
         h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
     return {"package": __version__, "code_sha256": h.hexdigest()[:16], "jax": jax.__version__}
+
+
+def check_run_out(out, settings: dict, what: str) -> Path:
+    """``out`` for a resumable run (``what``: "Monte Carlo", "rare-event"): new, empty, or
+    holding a run whose manifest has the very same ``settings`` (JSON-able); otherwise a
+    ``ValueError`` naming the settings that differ. Returns the folder, created."""
+    import json
+
+    out = Path(out)
+    manifest = out / "manifest.json"
+    if manifest.exists():
+        have = json.loads(manifest.read_text()).get("settings", {})
+        if have != settings:
+            diff = [k for k in settings if have.get(k) != settings[k]]
+            raise ValueError(f"--out {str(out)!r} holds a {what} run with other settings "
+                             f"({', '.join(diff)} differ); nothing was overwritten: choose "
+                             "another --out or rerun with the same settings to resume")
+    elif out.is_dir() and any(not q.name.startswith(".") for q in out.iterdir()):
+        raise ValueError(f"--out {str(out)!r} is not empty and holds no {what} run; "
+                         "choose a new or empty folder")
+    return check_out_dir(out)

@@ -254,20 +254,7 @@ def _counts(out: Path, run: Run) -> dict:
 
 def check_out(out, run: Run) -> Path:
     """``out`` for ``run``: new, empty, or holding a run with the very same settings."""
-    out = Path(out)
-    manifest = out / "manifest.json"
-    if manifest.exists():
-        have = json.loads(manifest.read_text())
-        if have.get("settings") != run.settings():
-            diff = [k for k in run.settings() if have.get("settings", {}).get(k)
-                    != run.settings()[k]]
-            raise ValueError(f"--out {str(out)!r} holds a Monte Carlo run with other settings "
-                             f"({', '.join(diff)} differ); nothing was overwritten: choose "
-                             "another --out or rerun with the same settings to resume")
-    elif out.is_dir() and any(not q.name.startswith(".") for q in out.iterdir()):
-        raise ValueError(f"--out {str(out)!r} is not empty and holds no Monte Carlo run; "
-                         "choose a new or empty folder")
-    return io.check_out_dir(out)
+    return io.check_run_out(out, json.loads(json.dumps(run.settings())), "Monte Carlo")
 
 
 def processes() -> tuple[int, int]:

@@ -677,7 +677,7 @@ def line(m: _Model, q_full: Proposal | None) -> dict:
 def _line_masses(m: _Model, cases: pd.DataFrame):
     """Each line's conditional crash probability along the gap: ``(mass, simulations,
     ends, bias bound)`` per line (``cases``: one row per line, any gap)."""
-    from .boundaries import bisect_changes
+    from .boundaries import bisect_changes, line_cases
 
     run, dist = m.run, m.dist
     cond = dist.conditional("long_dist", cases)
@@ -719,7 +719,7 @@ def _line_masses(m: _Model, cases: pd.DataFrame):
         lo_crash = mat[k_arr, [p[1] for p in pairs]]
 
         def crash_of(idx, gaps):
-            return m.sim(_line_cases(lines_frame, idx, gaps))[0]
+            return m.sim(line_cases(lines_frame, idx, gaps))[0]
 
         lo, hi = bisect_changes(crash_of, k_arr, lo, hi, lo_crash, run.tol)
         edge = (lo + hi) / 2
@@ -768,13 +768,6 @@ def cond_rows_pdf(cond, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
 def _neighbours(cols: np.ndarray):
     return [(int(cols[i]), int(cols[i + 1])) for i in range(cols.size - 1)]
 
-
-def _line_cases(lines: pd.DataFrame, idx: np.ndarray, gaps: np.ndarray) -> pd.DataFrame:
-    sel = lines.iloc[idx]
-    return pd.DataFrame({"ego_kmh": sel["ego_kmh"].to_numpy(),
-                         "cut_in_kmh": sel["cut_in_kmh"].to_numpy(),
-                         "long_dist": np.asarray(gaps, dtype=np.float64),
-                         "lat_vel": sel["lat_vel"].to_numpy()})
 
 
 ESTIMATE_COLUMNS = ("model", "method", "p", "ci_low", "ci_high", "rel_err", "simulations",
@@ -911,20 +904,8 @@ def _last_stage(folder: Path, run: Run, model: str) -> pd.DataFrame | None:
 
 def check_out(out, run: Run) -> Path:
     """``out`` for ``run``: new, empty, or holding a run with the very same settings."""
-    out = Path(out)
-    manifest = out / "manifest.json"
     settings = json.loads(json.dumps(run.settings()))
-    if manifest.exists():
-        have = json.loads(manifest.read_text()).get("settings", {})
-        if have != settings:
-            diff = [k for k in settings if have.get(k) != settings[k]]
-            raise ValueError(f"--out {str(out)!r} holds a rare-event run with other settings "
-                             f"({', '.join(diff)} differ); nothing was overwritten: choose "
-                             "another --out or rerun with the same settings to resume")
-    elif out.is_dir() and any(not q.name.startswith(".") for q in out.iterdir()):
-        raise ValueError(f"--out {str(out)!r} is not empty and holds no rare-event run; "
-                         "choose a new or empty folder")
-    out = io.check_out_dir(out)
+    out = io.check_run_out(out, settings, "rare-event")
     doc = {"settings": settings, "score": "min over driven steps of max(lon gap, lat gap), m"}
     text = json.dumps(doc, indent=1, sort_keys=True) + "\n"
     io.replace_atomic(out / "manifest.json", lambda f: f.write(text), mode="w")
