@@ -158,13 +158,8 @@ class Proposal:
                         self.defensive, tuple(self.variables[i] for i in idx))
 
     def log_g(self, z: np.ndarray) -> np.ndarray:
-        parts = []
-        for w, m, c in zip(self.weights, self.means, self.covs, strict=True):
-            chol = np.linalg.cholesky(c)
-            sol = np.linalg.solve(chol, (z - m).T)
-            logdet = 2 * np.log(np.diag(chol)).sum()
-            parts.append(math.log(w) - 0.5 * (sol ** 2).sum(0) - 0.5 * logdet
-                         + z.shape[1] * LOG_PHI0)
+        parts = [math.log(w) + _log_normal(z, m, c)
+                 for w, m, c in zip(self.weights, self.means, self.covs, strict=True)]
         return logsumexp(np.stack(parts), axis=0)
 
     def sample_z(self, rng: np.random.Generator, n: int) -> np.ndarray:
@@ -484,7 +479,7 @@ class _Model:
         return self.dist.log_pdf(self.dist.to_cases(x))
 
 
-def _cases_frame(m: _Model, x, log_f, log_q) -> dict:
+def _weights(log_f, log_q) -> dict:
     return {"log_f": log_f, "log_q": log_q, "weight": np.exp(log_f - log_q)}
 
 
@@ -499,7 +494,7 @@ def crude(m: _Model) -> dict:
         def make(rng=rng, n=n):
             x = m.sample_f(rng, n)
             lf = m.log_f(x)
-            return m.simulate(x, _cases_frame(m, x, lf, lf))
+            return m.simulate(x, _weights(lf, lf))
 
         frame = m.store.get("crude", m.name, i, make)
         m.simulations += len(frame)
@@ -535,7 +530,7 @@ def levels(m: _Model, space: Space | None = None) -> tuple[Proposal, list[dict]]
 
         def make(rng=rng, q=q):
             x, lf, lq = draw(space, q, rng, run.level_size, m.sample_f, m.log_f)
-            return m.simulate(x, _cases_frame(m, x, lf, lq))
+            return m.simulate(x, _weights(lf, lq))
 
         frame = m.store.get("level", m.name, t, make)
         m.simulations += len(frame)
@@ -595,7 +590,7 @@ def importance(m: _Model, q: Proposal) -> dict:
 
         def make(rng=rng, n=n):
             x, lf, lq = draw(m.space, q, rng, n, m.sample_f, m.log_f)
-            return m.simulate(x, _cases_frame(m, x, lf, lq))
+            return m.simulate(x, _weights(lf, lq))
 
         frame = m.store.get("final", m.name, i, make)
         m.simulations += len(frame)
