@@ -1,7 +1,7 @@
 """Benchmark: imperfect perception's cost, side by side with the exact sweep.
 
     python sweeps/bench_perception.py                  # the table (about 4 minutes on 2 cores)
-    python sweeps/bench_perception.py --update-readme  # written into README.md
+    python sweeps/bench_perception.py --update-readme  # written into docs/perception.md
     python sweeps/bench_perception.py --quick          # 2 draws, no DBN, no window table
 
 One run measures, on both grids (29,970 cases), compile apart (persistent cache off):
@@ -40,7 +40,7 @@ from jaxcutin.models import dbn  # noqa: E402
 from jaxcutin.perception import Perception  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench import machine, update_readme  # noqa: E402
+from bench import ROOT, machine, update_readme  # noqa: E402
 
 BASELINES = ["FSM", "CC_human_driver", "RSS", "Reg157"]
 NOISE = Perception(pos_sigma_m=0.1, speed_sigma_mps=0.1)
@@ -187,7 +187,7 @@ def main() -> None:
                     os.getloadavg()[0])
     print(text)
     if a.update_readme:
-        update_readme(text, begin=BEGIN, end=END)
+        update_readme(text, path=ROOT / "docs" / "perception.md", begin=BEGIN, end=END)
 
 
 if __name__ == "__main__":
