@@ -104,6 +104,7 @@ def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="
     m = model_registry.get(model)
     params = m.params_cls() if params is None else params
     cases, extra = scn.make_cases(frame, m, params, check_dtype(dtype))
+    m = scn.model_for(m)  # the model as the engine runs it in this scenario
     seen = None
     if perception is not None and (perception.active or trace):  # traces: its columns
         values = frame[list(scn.case_columns)].to_numpy(np.float64)

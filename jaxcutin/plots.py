@@ -74,5 +74,5 @@ def _ticks(ax, m: pd.DataFrame) -> None:
     whole = all(float(v).is_integer() for v in m.index)
     ax.set_yticklabels([f"{v:g}" if whole else f"{v:.2g}" for v in m.index[::step_y]],
                        fontsize=8)
-    ax.set_xlabel(names[m.columns.name], fontsize=9)
-    ax.set_ylabel(names[m.index.name], fontsize=9)
+    ax.set_xlabel(names.get(m.columns.name, m.columns.name), fontsize=9)  # else the column
+    ax.set_ylabel(names.get(m.index.name, m.index.name), fontsize=9)

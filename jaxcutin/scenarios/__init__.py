@@ -6,7 +6,7 @@ observes, its outputs) and one ``register(...)`` line below.
 
 from __future__ import annotations
 
-from . import car_following, cut_in, cut_out
+from . import alks_cut_in, car_following, cut_in, cut_out
 from .base import Scenario
 
 REGISTRY: dict[str, Scenario] = {}
@@ -23,6 +23,7 @@ def register(scenario: Scenario) -> Scenario:
 register(cut_in.SCENARIO)
 register(cut_out.SCENARIO)
 register(car_following.SCENARIO)
+register(alks_cut_in.SCENARIO)
 
 
 def get(name: str) -> Scenario:

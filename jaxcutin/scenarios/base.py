@@ -149,6 +149,12 @@ class Scenario:
             return f"{model.name} reads a lateral track, which {self.name} does not give"
         return None
 
+    def model_for(self, model):
+        """The model object the engine runs here (default: ``model``; a scenario that runs
+        models with another scenario's checks returns a copy carrying them, see
+        :mod:`jaxcutin.scenarios.alks_cut_in`)."""
+        return model
+
     def make_cases(self, frame: pd.DataFrame, model, params, dtype):
         """``(cases, extra)``: the per-case leaves for ``model`` and extra result columns."""
         raise NotImplementedError
