@@ -36,7 +36,7 @@ from .scenarios import cut_in
 
 COARSE_STEP_M = 0.25
 COLUMNS = ("model", "protocol", "ego_kmh", "cut_in_kmh", "lat_vel", "crash_from_m",
-           "crash_to_m", "crash_from_ttc_s", "crash_to_ttc_s", "crash_type")
+           "crash_to_m", "crash_from_ttc_s", "crash_to_ttc_s", "crash_type", "narrow")
 
 
 def grid_pairs() -> list[tuple[float, float]]:
@@ -226,13 +226,82 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
             progress(f"{name}, {proto}: {n_lines} lines, {len(ivals)} crash intervals "
                      f"({time.perf_counter() - t0:.1f} s)")
     df = pd.DataFrame(rows, columns=list(COLUMNS))
+    step = float(gaps[1] - gaps[0]) if n_coarse > 1 else 0.0
+    df["narrow"] = narrow(df, step, (g0, g1))
     df = df.sort_values(["model", "protocol", "ego_kmh", "cut_in_kmh", "lat_vel",
                          "crash_from_m"], kind="stable", key=_model_order(names))
     df = df.reset_index(drop=True)
-    df.attrs.update(coarse_step_m=float(gaps[1] - gaps[0]) if n_coarse > 1 else 0.0,
+    df.attrs.update(coarse_step_m=step,
                     tol_m=float(tol), sweeps=sweeps, cases_run=int(cases_run),
                     seconds=time.perf_counter() - t0, gap=(g0, g1), lines=n_lines)
+    for line in narrow_notes(df):
+        if progress:
+            progress(line)
     return df
+
+
+def narrow(df: pd.DataFrame, step: float, gap: tuple[float, float]) -> np.ndarray:
+    """Which intervals are **narrow**: found ends less than the coarse ``step`` apart
+    (zero width included: one coarse gap that crashed between two that did not, with no
+    bisection midpoint inside), away from the scanned range's ends. Only an interval at
+    least ``step`` wide always holds a coarse gap; a narrower one is found or missed by
+    where the scan's gaps fall (its phase: the range's start), so narrow intervals are
+    flagged, and left out of :func:`avoidable_ttc`. Reg157's are crash windows a few
+    millimetres wide that recur every closing distance per step (the speed difference
+    over 10 Hz) past its main intervals: the ego touches the cut-in car at one sample."""
+    a, b = df["crash_from_m"].to_numpy(float), df["crash_to_m"].to_numpy(float)
+    with np.errstate(invalid="ignore"):
+        thin = (b - a) < step - 1e-9
+        at_end = (a <= gap[0] + 1e-9) | (b >= gap[1] - 1e-9)
+    return np.isfinite(a) & thin & ~at_end
+
+
+def narrow_notes(df: pd.DataFrame) -> list[str]:
+    """One line per model and protocol with narrow intervals: how many, on how many lines,
+    how many of zero width, and whether they recur every closing distance per step."""
+    out = []
+    if "narrow" not in df or not df["narrow"].any():
+        return out
+    step = df.attrs.get("coarse_step_m", COARSE_STEP_M)
+    for (model, proto), g in df[df["narrow"]].groupby(["model", "protocol"], sort=False):
+        zero = int((g["crash_to_m"] <= g["crash_from_m"]).sum())
+        lines = g.groupby(["ego_kmh", "cut_in_kmh", "lat_vel"]).ngroups
+        every = ""
+        dv = (g["ego_kmh"] - g["cut_in_kmh"]).to_numpy() / 3.6 / 10.0  # closing m per step
+        pos = g["crash_from_m"].to_numpy()
+        recur = 0
+        for _, h in g.assign(_p=pos, _d=dv).groupby(["ego_kmh", "cut_in_kmh", "lat_vel"]):
+            if len(h) > 1:
+                gaps_ = np.diff(np.sort(h["_p"].to_numpy())) / h["_d"].iloc[0]
+                recur += int((np.abs(gaps_ - np.round(gaps_)) < 0.05).all())
+        if recur:
+            every = (f"; on {recur} of those lines they lie whole multiples of the closing "
+                     "distance per step (speed difference / 10 Hz) apart: crash windows a few "
+                     "mm wide that recur along the line, which a scan finds or misses by the "
+                     "phase of its gaps")
+        out.append(f"{model}, {proto}: {len(g)} narrow crash intervals (under the coarse "
+                   f"step of {step:.3g} m; {zero} of zero width) on {lines} lines{every}; "
+                   "flagged in boundary.csv (narrow) and left out of the avoidable TTC; a "
+                   "finer --gap step finds more of them")
+    return out
+
+
+def avoidable_ttc(df: pd.DataFrame) -> pd.DataFrame:
+    """Per (model, protocol, pair, lateral speed): the TTC at the cut-in's start above
+    which no gap crashes, from the intervals that are not :func:`narrow` (independent of
+    the scan's phase: an interval at least a coarse step wide is always found, its ends to
+    ``tol``), 0 where there is none; ``narrow_above``: whether narrow intervals lie above it
+    (Reg157's windows), and ``reaches_end``: the crash reaches the scanned range's end."""
+    keys = ["model", "protocol", "ego_kmh", "cut_in_kmh", "lat_vel"]
+    wide = df.assign(_ttc=df["crash_to_ttc_s"].where(~df["narrow"]),
+                     _to=df["crash_to_m"].where(~df["narrow"]))
+    by = wide.groupby(keys, sort=False)
+    res = by["_ttc"].max().fillna(0.0).rename("avoidable_ttc_s").to_frame()
+    res["reaches_end"] = by["_to"].max().to_numpy() >= df.attrs.get("gap", (0, np.inf))[1] - 1e-9
+    top = df[df["narrow"]].groupby(keys, sort=False)["crash_to_ttc_s"].max()
+    res["narrow_above"] = top.reindex(res.index).fillna(-np.inf).to_numpy() > \
+        res["avoidable_ttc_s"].to_numpy()
+    return res.reset_index()
 
 
 def _model_order(names):
@@ -268,7 +337,7 @@ def _row(model, protocol, line, a, b, kind) -> dict:
     return {"model": model, "protocol": protocol, "ego_kmh": line["ego_kmh"],
             "cut_in_kmh": line["cut_in_kmh"], "lat_vel": line["lat_vel"],
             "crash_from_m": a, "crash_to_m": b, "crash_from_ttc_s": a / dv,
-            "crash_to_ttc_s": b / dv, "crash_type": kind}
+            "crash_to_ttc_s": b / dv, "crash_type": kind, "narrow": False}
 
 
 def inside(df: pd.DataFrame, model: str, protocol: str, ego, cut, lat, gaps) -> np.ndarray:
@@ -382,31 +451,43 @@ def plot_pair(df: pd.DataFrame, path, ego: float, cut: float, protocol: str = "j
 
 def plot_avoidable_ttc(df: pd.DataFrame, path, protocol: str = "jrc"):
     """R157-style: per ego speed (its slowest cut-in), the TTC at the start of the cut-in
-    above which every gap is collision-free, against the lateral speed, per model."""
+    above which every gap is collision-free, against the lateral speed, per model
+    (:func:`avoidable_ttc`: narrow intervals left out, so the figure does not depend on
+    where the scan's gaps fall; crosses mark lines with narrow crash windows above it)."""
+    import textwrap
+
     from .figures import _plt, _save, style
 
     plt = _plt()
+    if "narrow" not in df:
+        df = df.assign(narrow=False)
     g = df[df["protocol"] == protocol]
     pairs = (g[["ego_kmh", "cut_in_kmh"]].drop_duplicates().sort_values(["ego_kmh",
                                                                          "cut_in_kmh"]))
     pairs = pairs.groupby("ego_kmh").first().reset_index()
+    av = avoidable_ttc(df)
+    av = av[av["protocol"] == protocol]
     n = len(pairs)
     ncol = min(n, 4)
     nrow = -(-n // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.8 * nrow), squeeze=False,
+    width = max(4.2 * ncol, 7.0)  # one panel too leaves its title room
+    fig, axes = plt.subplots(nrow, ncol, figsize=(width, 3.8 * nrow + 0.6), squeeze=False,
                              sharey=True, constrained_layout=True)
+    any_narrow = False
     for ax, (_, pr) in zip(axes.flat, pairs.iterrows(), strict=False):
-        line = g[(g["ego_kmh"] == pr["ego_kmh"]) & (g["cut_in_kmh"] == pr["cut_in_kmh"])]
-        end = df.attrs.get("gap", (np.nan, np.nan))[1]
+        line = av[(av["ego_kmh"] == pr["ego_kmh"]) & (av["cut_in_kmh"] == pr["cut_in_kmh"])]
         for model in dict.fromkeys(line["model"]):
-            by = line[line["model"] == model].groupby("lat_vel")
-            m, last = by["crash_to_ttc_s"].max(), by["crash_to_m"].max()
+            m = line[line["model"] == model].sort_values("lat_vel")
             colour, marker = style(model)
-            ax.plot(m.index, m.fillna(0.0).to_numpy(), color=colour, marker=marker, ms=3,
-                    lw=1.4, label=model)
-            cut_off = last.to_numpy() >= end  # the crash reaches the scanned range's end
-            ax.scatter(m.index[cut_off], m.to_numpy()[cut_off], s=60, facecolors="none",
-                       edgecolors=colour, zorder=4)
+            x, y = m["lat_vel"].to_numpy(), m["avoidable_ttc_s"].to_numpy()
+            ax.plot(x, y, color=colour, marker=marker, ms=3, lw=1.4, label=model)
+            cut_off = m["reaches_end"].to_numpy()  # the crash reaches the range's end
+            ax.scatter(x[cut_off], y[cut_off], s=60, facecolors="none", edgecolors=colour,
+                       zorder=4)
+            thin = m["narrow_above"].to_numpy()
+            any_narrow |= bool(thin.any())
+            ax.scatter(x[thin], y[thin], s=40, marker="x", color=colour, zorder=5,
+                       linewidths=1)
         ax.set_title(f"ego {pr['ego_kmh']:g}, cut-in {pr['cut_in_kmh']:g} km/h", fontsize=10)
         ax.set_xlabel("lateral speed (m/s)")
         ax.grid(alpha=0.3)
@@ -415,7 +496,9 @@ def plot_avoidable_ttc(df: pd.DataFrame, path, protocol: str = "jrc"):
     for ax in axes[:, 0]:
         ax.set_ylabel("TTC at the cut-in's start\nabove which no crash (s)")
     axes.flat[0].legend(fontsize=8)
-    fig.suptitle(f"Avoidable TTC against lateral speed (protocol {protocol}; 0: no crash at "
-                 "any gap; circled: the crash reaches the end of the gaps scanned, so at least "
-                 "this)", fontsize=10)
+    title = (f"Avoidable TTC against lateral speed (protocol {protocol}; 0: no crash at any "
+             "gap; circled: the crash reaches the end of the gaps scanned, so at least this"
+             + ("; x: narrow crash windows, under the coarse step, lie above it: left out, "
+                "see boundary.csv" if any_narrow else "") + ")")
+    fig.suptitle("\n".join(textwrap.wrap(title, int(width * 12))), fontsize=10)
     return _save(fig, path)

@@ -53,6 +53,21 @@ def _err(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _devices() -> str:
+    """``on 2 CPU devices``: what a batched command's cases are split over (this process's
+    JAX devices; with several processes, theirs and the run's total)."""
+    import jax
+
+    local = jax.local_devices()
+    kinds = "/".join(sorted({d.platform.upper() for d in local}))
+    n = len(local)
+    text = f"on {n} {kinds} device{'s' if n != 1 else ''}"
+    if jax.process_count() > 1:
+        text += (f" (process {jax.process_index()} of {jax.process_count()}, "
+                 f"{jax.device_count()} devices in all)")
+    return text
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxcutin",
@@ -81,7 +96,11 @@ def _parser() -> argparse.ArgumentParser:
                                    "OUT/cases_results.csv. Columns: cut_in: ego_kmh, cut_in_kmh,"
                                    " long_dist, lat_vel; cut_out: velocity, front_distance, "
                                    "lateral_velocities; car_following: max_deceleration, "
-                                   "velocity")
+                                   "velocity; or an OpenSCENARIO variation file FILE.xosc "
+                                   "(its template's parameters: alks_cut_in)")
+    s.add_argument("--only-supported", action="store_true",
+                   help="--cases FILE.xosc: keep the combinations the scenario can represent "
+                        "(its unknown parameters at their template values) instead of refusing")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     s.add_argument("--protocol", default="jrc",
@@ -90,6 +109,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
     _perception_flags(s)
+
+    from . import export  # jaxcutin export: concrete OpenSCENARIO files
+
+    export.add_parser(sub, common)
 
     r = sub.add_parser("reproduce", parents=[common],
                        help="every table and figure of the paper, and a report")
@@ -213,7 +236,7 @@ def _parser() -> argparse.ArgumentParser:
     _params_flags(fz)
 
     rb = sub.add_parser("robustness", parents=[common],
-                        help="crash %, unneeded braking and braking under noise or latency "
+                        help="crash %%, unneeded braking and braking under noise or latency "
                              "levels, with intervals")
     rb.add_argument("--kind", required=True,
                     help="pos (position noise sigma, m), speed (speed noise sigma, m/s) or "
@@ -290,7 +313,8 @@ def _perception_flags(p: argparse.ArgumentParser, draws: bool = True) -> None:
     g.add_argument("--latency", dest="latency_s", metavar="SECONDS",
                    help="sensing latency: the model sees the state this long ago (default 0)")
     g.add_argument("--latency-mode", default=None,
-                   help="constant (default: round(latency x 10 Hz) steps), fixed_poisson "
+                   help="constant (default: latency x 10 Hz steps, rounded half up), "
+                        "fixed_poisson "
                         "(one Poisson draw per case) or poisson (a draw every step)")
     if draws:
         g.add_argument("--draws", default=None, metavar="K",
@@ -403,6 +427,9 @@ def _model_params(a: argparse.Namespace, names: list[str]) -> dict:
 def cmd_sweep(a: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     try:
+        from . import openscenario  # --cases FILE.xosc: a variation file (sets a.scenario)
+
+        variation = openscenario.for_sweep(a)
         scn = api.check_scenario(a.scenario)
         if len(scn.grids) == 1 and a.speed_range != "all":
             raise ValueError(f"--range is for cut_in only; {a.scenario} has one grid")
@@ -413,7 +440,8 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         if a.protocol not in scn.protocols:
             raise ValueError(f"--protocol {a.protocol} is for cut_in only; {a.scenario} cases "
                              "end as JRC-FSM ends them")
-        cases = scn.validate(_read_cases(a.cases)) if a.cases else None
+        cases = (scn.validate(variation.cases) if variation is not None
+                 else scn.validate(_read_cases(a.cases)) if a.cases else None)
         params = _model_params(a, names)
         perception, draws, seed = _perception(a)
         out = io.check_out_dir(a.out)
@@ -425,7 +453,16 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     seen = ""
     if perception is not None:
         seen = f", perception {perception.label()}, {draws} draw(s) of seed {seed}"
-    _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}{seen}")
+    _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}{seen}, "
+         f"{_devices()}")
+    if perception is not None:
+        from . import perception as percep
+
+        note = percep.latency_note(perception)
+        if note:
+            _err(note)
+    for line in variation.report() if variation is not None else ():
+        _err(line)
     results = api.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
         dtype=a.dtype, progress=_err, protocol=a.protocol, params=params,
@@ -455,6 +492,9 @@ def cmd_sweep(a: argparse.Namespace) -> int:
             from .plots import crash_maps
 
             _err(f"wrote {crash_maps(results, a.scenario, out / f'{a.scenario}_crash_map.png')}")
+    from . import r157
+
+    r157.after_sweep(results, out, a.protocol, _err)  # r157.csv (protocol full)
     _print_table(results)
     compile_s = sum(t["compile_s"] for t in timing.values())
     run_s = sum(t["run_s"] for t in timing.values())
@@ -505,7 +545,8 @@ def cmd_boundary(a: argparse.Namespace) -> int:
         raise UsageError(_flagged(str(e), flags=BOUNDARY_FLAGS)) from None
     n_pairs = 28 if pairs == "grid" else len(pairs)
     _err(f"jaxcutin boundary: {n_pairs} pairs x {len(lat)} lateral speeds, gaps "
-         f"{gap[0]:g} to {gap[1]:g} m to {a.tol:g} m, models {', '.join(names)}")
+         f"{gap[0]:g} to {gap[1]:g} m to {a.tol:g} m, models {', '.join(names)}, "
+         f"{_devices()}")
     df = bd.boundary(pairs, lat, gap, a.tol, names, a.protocol, params, progress=_err,
                      coarse_step=coarse)
     io.write_csv_atomic(df, out / "boundary.csv")
@@ -524,6 +565,11 @@ def cmd_boundary(a: argparse.Namespace) -> int:
     bd.plot_avoidable_ttc(df, out / "avoidable_ttc.png",
                           "jrc" if a.protocol == "both" else a.protocol)
     at = df.attrs
+    thin = int(df["narrow"].sum())
+    if thin:
+        print(f"{thin:,} of the crash intervals are narrow (under the coarse step: found or "
+              "missed by where the scan's gaps fall; flagged in boundary.csv's narrow column "
+              "and left out of avoidable_ttc.png)")
     print(f"{len(df):,} rows ({int(df['crash_from_m'].notna().sum()):,} crash intervals) in "
           f"{out / 'boundary.csv'}; {at['sweeps']} batched sweeps, {at['cases_run']:,} cases, "
           f"coarse step {at['coarse_step_m']:.3f} m, {at['seconds']:.1f} s; total "
@@ -557,13 +603,17 @@ def cmd_montecarlo(a: argparse.Namespace) -> int:
                              f"--num-processes >= 1; got {a.process_id} of {a.num_processes}")
         if a.num_processes > 1 and not a.coordinator:
             raise ValueError("--coordinator HOST:PORT is needed with --num-processes > 1")
+        io.check_unlocked(a.out, "Monte Carlo", a.process_id, a.num_processes)
     except (ValueError, TypeError) as e:
         raise UsageError(_flagged(str(e), flags=MONTECARLO_FLAGS)) from None
-    _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
-         f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}")
-    if a.num_processes > 1:
+    if a.num_processes > 1:  # before JAX's backend starts (the device count below)
         mc.start_distributed(a.coordinator, a.num_processes, a.process_id)
-    est = mc.montecarlo(a.cases, a.out, progress=_err, **run_settings)
+    _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
+         f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}, {_devices()}")
+    try:
+        est = mc.montecarlo(a.cases, a.out, progress=_err, **run_settings)
+    except io.OutInUse as e:  # started meanwhile
+        raise UsageError(str(e)) from None
     if est is None:
         return 0
     with pd.option_context("display.width", 120, "display.float_format", "{:.5f}".format):
@@ -583,7 +633,6 @@ RARE_NUMBERS = {"budget": int, "target_rel_err": float, "seed": int, "level_size
 
 
 def cmd_rare(a: argparse.Namespace) -> int:
-    from . import distributions as dists
     from . import rare
 
     t0 = time.perf_counter()
@@ -597,7 +646,9 @@ def cmd_rare(a: argparse.Namespace) -> int:
                 raise ValueError(f"{dest} must be a {'whole ' if kind is int else ''}number; "
                                  f"got {raw!r}") from None
         try:
-            dist = dists.load(a.distribution)
+            from . import openscenario  # FILE.json, or a Stochastic FILE.xosc
+
+            dist = openscenario.load_distribution(a.distribution)
         except (ValueError, OSError) as e:
             raise ValueError(f"--distribution {a.distribution}: {e}") from None
         names = api.scenario_models("cut_in", a.models)
@@ -606,12 +657,16 @@ def cmd_rare(a: argparse.Namespace) -> int:
                             params=params, line_proposal=a.line_proposal, **values)
         run = rare.Run(dist, **run_settings)
         rare.check_out(a.out, run)
+        io.check_unlocked(a.out, "rare-event")
     except (ValueError, TypeError) as e:
         raise UsageError(_flagged(str(e), flags=RARE_FLAGS)) from None
     _err(f"jaxcutin rare: method {run.method}, models {', '.join(names)}, budget "
          f"{run.budget:,} simulations a model, target relative error {run.target:g}, seed "
-         f"{run.seed}")
-    est = rare.rare(dist, a.out, progress=_err, **run_settings)
+         f"{run.seed}, {_devices()}")
+    try:
+        est = rare.rare(dist, a.out, progress=_err, **run_settings)
+    except io.OutInUse as e:  # started meanwhile
+        raise UsageError(str(e)) from None
     with pd.option_context("display.width", 140, "display.float_format", "{:.4g}".format):
         print(est.to_string(index=False))
     for row in est.itertuples(index=False):
@@ -628,7 +683,6 @@ def cmd_rare(a: argparse.Namespace) -> int:
 
 
 def cmd_falsify(a: argparse.Namespace) -> int:
-    from . import distributions as dists
     from . import falsify as fz
 
     t0 = time.perf_counter()
@@ -642,7 +696,9 @@ def cmd_falsify(a: argparse.Namespace) -> int:
                                  f"{getattr(a, dest)!r}") from None
         fz.check_args(a.method, values["budget"], values["seed"])
         try:
-            dist = dists.load(a.distribution)
+            from . import openscenario  # FILE.json, or a Stochastic FILE.xosc
+
+            dist = openscenario.load_distribution(a.distribution)
         except (ValueError, OSError) as e:
             raise ValueError(f"--distribution {a.distribution}: {e}") from None
         names = api.scenario_models("cut_in", a.models)
@@ -653,7 +709,7 @@ def cmd_falsify(a: argparse.Namespace) -> int:
         raise UsageError(_flagged(str(e), flags={"method": "--method", "budget": "--budget",
                                                  "seed": "--seed"})) from None
     _err(f"jaxcutin falsify: method {a.method}, models {', '.join(names)}, budget "
-         f"{values['budget']:,} simulations a model, seed {values['seed']}")
+         f"{values['budget']:,} simulations a model, seed {values['seed']}, {_devices()}")
     df = fz.falsify(dist, out, names, a.method, values["budget"], values["seed"], a.protocol,
                     params, progress=_err)
     cols = ["model", "found", "simulations_to_first_crash", "simulations", "best_log_density",
@@ -690,7 +746,8 @@ def cmd_robustness(a: argparse.Namespace) -> int:
     except (ValueError, TypeError) as e:
         raise UsageError(_flagged(str(e))) from None
     _err(f"jaxcutin robustness: {a.kind} at {', '.join(f'{v:g}' for v in levels)}, {draws} "
-         f"draw(s), {a.speed_range} grid(s), models {', '.join(names)}, protocol {a.protocol}")
+         f"draw(s), {a.speed_range} grid(s), models {', '.join(names)}, protocol {a.protocol}, "
+         f"{_devices()}")
     t0 = time.perf_counter()
     curve, versus = rob.robustness(a.kind, levels, draws, a.speed_range, names, seed,
                                    a.protocol, a.latency_mode, params, progress=_err)
@@ -715,6 +772,8 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     def progress(msg: str) -> None:
         _err(f"[{time.perf_counter() - t0:5.1f} s] {msg}")
 
+    _err(f"jaxcutin reproduce: every table and figure of the paper into {a.out}, "
+         f"{_devices()}")
     path = rp.reproduce(a.out, force=True, progress=progress)
     print(f"wrote {path} with its tables and figures ({time.perf_counter() - t0:.1f} s)")
     return 0
@@ -813,6 +872,11 @@ def cmd_one_case(a: argparse.Namespace) -> int:
             print(line)
     print(f"steps run: {int(df['active'].sum())} of {scn.steps_of(df)}")
     if perception is not None:
+        from . import perception as percep
+
+        note = percep.latency_note(perception)
+        if note:
+            print(note)
         run = df[df["active"]]
         err = {c: (run[f"perceived_{c}"] - run[c]).std() for c in ("cut_y_m", "cut_vy_mps")
                if c in run}
@@ -871,6 +935,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_rare(args)
         if args.command == "falsify":
             return cmd_falsify(args)
+        if args.command == "export":
+            from . import export
+
+            return export.cmd(args, UsageError)
         return cmd_one_case(args)
     except UsageError as e:
         _err(f"jaxcutin {args.command}: error: {e}")

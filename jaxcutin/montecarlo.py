@@ -6,7 +6,10 @@ settings and its own index, so chunks can be run in any order, skipped when alre
 written, and a resumed run's files equal an uninterrupted run's bit for bit. Every
 chunk runs every model through the engine's compiled scan (the last chunk padded to
 the chunk size, so one program per model), so memory does not grow with the number
-of cases.
+of cases. Each chunk written gets a record (its rows, bytes and SHA-256, and the run's
+settings digest: :func:`jaxcutin.io.write_record`), and a rerun reuses a chunk only where
+its file matches its record: a damaged, truncated or foreign one is recomputed, named in
+a line. One run at a time per folder (:class:`jaxcutin.io.RunLock`).
 
 Distributions (cut-in): ``uniform`` samples each column uniformly in its range, the
 cut-in speed below the ego's (uniform between its range's low end and the smaller of
@@ -282,17 +285,41 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
     estimate (one row per model), or None where other processes of the run still have
     chunks to write. ``settings``: those of :class:`Run`. With several processes
     (:func:`start_distributed`) each runs its share of the chunks into the same ``out``
-    (a folder they all see); the last to finish writes the estimate."""
+    (a folder they all see); the last to finish writes the estimate.
+
+    Every chunk written gets a record (``chunks/_records/part-NNNNN.json``: the run's
+    settings digest, the chunk's index, rows, bytes and SHA-256); a rerun reuses a chunk
+    only where its file matches its record, and recomputes a missing, damaged, truncated
+    or foreign one, saying which and why. One run at a time per ``out`` (a lock file;
+    the processes of one ``jax.distributed`` run share it): another raises
+    :class:`jaxcutin.io.OutInUse`."""
     run = Run(cases, **settings)
     out = check_out(out, run)
     rank, size = processes()
+    with io.RunLock(out, "Monte Carlo", rank, size):
+        return _montecarlo(run, out, rank, size, progress, bar)
+
+
+def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):
     mine = [i for i in range(run.n_chunks) if i % size == rank]
-    _write_manifest(out, run)
-    done = [i for i in mine if _part(out, i).exists()]
     say = progress or (lambda s: None)
+    digest = io.settings_digest(run.settings())
+    records = {}
+    for i in mine:  # every chunk it would skip, verified against its record
+        part = _part(out, i)
+        if not part.exists():
+            continue
+        why = io.check_part(part, digest, i, _rows(run, i))
+        if why is None:
+            records[i] = io.read_record(part)
+        else:
+            say(f"chunk {part.relative_to(out)}: {why}; recomputing it")
+    _write_manifest(out, run, records)
+    done = sorted(records)
     if done:
-        say(f"resuming: {len(done)} of {len(mine)} chunks already written, skipped")
-    todo = [i for i in mine if i not in set(done)]
+        say(f"resuming: {len(done)} of {len(mine)} chunks already written, skipped (their "
+            "rows and SHA-256 match their records)")
+    todo = [i for i in mine if i not in records]
     bar = sys.stderr.isatty() if bar is None else bar
     tq = None
     if bar and todo:
@@ -304,7 +331,8 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
     for i in todo:
         res = run.run_chunk(i)
         _write_parquet(res, _part(out, i))
-        _write_manifest(out, run)
+        records[i] = io.write_record(_part(out, i), digest, i)
+        _write_manifest(out, run, records)
         n = len(res) // len(run.models)
         n_run += n
         if tq is not None:
@@ -316,20 +344,33 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
                 f"ETA {left / rate:.0f} s")
     if tq is not None:
         tq.close()
-    if not all(_part(out, i).exists() for i in range(run.n_chunks)):
+    # the other processes' chunks: done where their files match their records
+    for i in range(run.n_chunks):
+        part = _part(out, i)
+        if i not in records and part.exists() and io.check_part(part, digest, i,
+                                                                _rows(run, i)) is None:
+            records[i] = io.read_record(part)
+    if len(records) < run.n_chunks:
         say(f"process {rank} of {size}: its chunks are written; the estimate comes with the "
             "last process to finish (or a rerun)")
         return None
     est = estimate(_counts(out, run))
     io.write_csv_atomic(est, out / "estimate.csv")
-    _write_manifest(out, run)
+    _write_manifest(out, run, records)
     return est
 
 
-def _write_manifest(out: Path, run: Run) -> None:
-    """The settings and the chunks on disk now (every process may write it: atomic)."""
-    done = [i for i in range(run.n_chunks) if _part(out, i).exists()]
-    doc = {"settings": run.settings(), "chunks": run.n_chunks, "chunks_done": done,
+def _rows(run: Run, index: int) -> int:
+    """The rows of chunk ``index``'s file: its cases times the models."""
+    return min(run.chunk, run.cases - index * run.chunk) * len(run.models)
+
+
+def _write_manifest(out: Path, run: Run, records: Mapping[int, dict]) -> None:
+    """The settings and the chunks written with their records, as this process knows them
+    (every process may write it: atomic; the last one knows them all)."""
+    doc = {"settings": run.settings(), "chunks": run.n_chunks, "chunks_done": sorted(records),
+           "chunk_records": {f"{i:05d}": {k: records[i][k] for k in ("rows", "bytes", "sha256")}
+                             for i in sorted(records)},
            "interval": "Wilson score interval, 95 %, per model"}
     io.replace_atomic(out / "manifest.json",
                       lambda f: f.write(json.dumps(doc, indent=1, sort_keys=True) + "\n"),

@@ -6,8 +6,9 @@ vehicle's longitudinal and lateral position and speed as the true values at
 ``max(k - d_k, 0)`` plus independent Gaussian noise, from the first index on (the
 cut-in lead-in included). The crash test, the minimum TTC, the other vehicles' motion
 and the ego's own state stay true. The delay ``d_k`` in steps is
-``round(latency_s * freq)`` (``constant``), one Poisson draw of mean ``latency_s *
-freq`` per case (``fixed_poisson``) or a fresh one every step (``poisson``).
+:func:`latency_steps` (``constant``: ``latency_s * freq`` rounded half up to whole
+steps), one Poisson draw of mean ``latency_s * freq`` per case (``fixed_poisson``) or a
+fresh one every step (``poisson``).
 
 Draws are paired and reproducible. A case's noise is a function of the seed, the
 draw index, the case's own values (its scenario columns, bit for bit: not its row or
@@ -53,6 +54,32 @@ PERCEIVED = tuple(f"perceived_{c}" for c in CHANNELS)
 TAIL = 1e-12  # Poisson delays beyond the 1 - TAIL quantile are clipped to it
 MAX_SIGMA = 100.0  # sigmas and latency beyond these are not perception any more
 MAX_LATENCY_S = 10.0
+FREQ_HZ = 10.0  # every scenario's sample rate: the steps a latency is counted in
+STEP_TOL = 1e-6  # steps: a product this close below a half (float noise) rounds up
+
+
+def latency_steps(latency_s: float, freq_hz: float = FREQ_HZ) -> int:
+    """The constant latency's delay in whole steps: ``latency_s * freq_hz`` rounded half
+    up (``floor(x + 0.5)``, a product within :data:`STEP_TOL` below a half counted as the
+    half, so 0.05 s at 10 Hz is 1 step, 0.15 s 2, 0.25 s 3: every level of a curve keeps
+    its order, and a latency is never shorter than it says by more than half a step).
+    Python's ``round`` (half to even, used before) made 0.05 s no delay at all and 0.15 and
+    0.25 s the same 2 steps."""
+    return int(math.floor(float(latency_s) * freq_hz + 0.5 + STEP_TOL))
+
+
+def latency_note(p: Perception, freq_hz: float = FREQ_HZ) -> str | None:
+    """A line saying what a constant latency became where it is not a whole number of
+    steps (None where it is, or for the Poisson modes, whose mean is exact)."""
+    if p.latency_mode != "constant" or p.latency_s <= 0:
+        return None
+    x = float(p.latency_s) * freq_hz
+    d = latency_steps(p.latency_s, freq_hz)
+    if abs(x - round(x)) < STEP_TOL:
+        return None
+    return (f"latency {p.latency_s:g} s is {x:.6g} steps at {freq_hz:g} Hz: it runs as {d} "
+            f"step{'s' if d != 1 else ''} ({d / freq_hz:g} s; constant latency is rounded "
+            "half up to whole steps)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +121,14 @@ class Perception:
         s = self.sigmas
         return {"noise_pos_m": s[0], "noise_pos_lat_m": s[1], "noise_speed_mps": s[2],
                 "noise_speed_lat_mps": s[3], "latency_s": float(self.latency_s),
-                "latency_mode": self.latency_mode}
+                "latency_mode": self.latency_mode, "latency_delay_steps": self.steps()}
+
+    def steps(self, freq_hz: float = FREQ_HZ) -> float:
+        """The delay in steps the run applies: the constant mode's whole steps
+        (:func:`latency_steps`), the Poisson modes' mean ``latency_s * freq_hz``."""
+        if self.latency_mode == "constant":
+            return float(latency_steps(self.latency_s, freq_hz))
+        return float(self.latency_s) * freq_hz
 
     def label(self) -> str:
         """A short name for folders, as the fork names them (``noise_p0.3_s0_lat0.15poisson``)."""
@@ -193,7 +227,7 @@ def max_delay(p: Perception, freq_hz: float) -> int:
     if mean <= 0:
         return 0
     if p.latency_mode == "constant":
-        return int(round(mean))
+        return latency_steps(p.latency_s, freq_hz)
     return poisson_support(mean)
 
 
@@ -217,7 +251,8 @@ def settings(p: Perception, freq_hz: float) -> tuple[Settings, tuple]:
         j = np.arange(reach)
         logpmf = j * math.log(mean) - mean - np.array([math.lgamma(i + 1) for i in j])
         cdf = np.cumsum(np.exp(logpmf))
-    vals = Settings(jnp.asarray(sig), jnp.int32(round(mean)), jnp.asarray(cdf, jnp.float32))
+    vals = Settings(jnp.asarray(sig), jnp.int32(latency_steps(p.latency_s, freq_hz)),
+                    jnp.asarray(cdf, jnp.float32))
     return vals, (tuple(bool(s > 0) for s in sig), mode)
 
 

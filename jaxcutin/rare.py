@@ -420,10 +420,13 @@ def _check_open(name, v, lo, hi):
 
 class Store:
     """The batches of a run on disk (Parquet), read back on a rerun instead of simulated;
-    ``None`` as the folder keeps nothing."""
+    ``None`` as the folder keeps nothing. Every batch written gets a record
+    (``_records/part-NNNNN.json`` beside it: the run's settings digest, the batch's index,
+    rows, bytes and SHA-256); a batch is read back only where its file matches its record,
+    else simulated again with a line (``say``) naming it and why."""
 
-    def __init__(self, out: Path | None):
-        self.out = out
+    def __init__(self, out: Path | None, run: str = "", say: Callable[[str], None] | None = None):
+        self.out, self.run, self.say = out, run, say or (lambda s: None)
 
     def path(self, kind: str, model: str, index: int) -> Path | None:
         if self.out is None:
@@ -434,7 +437,10 @@ class Store:
     def get(self, kind, model, index, make: Callable[[], pd.DataFrame]) -> pd.DataFrame:
         path = self.path(kind, model, index)
         if path is not None and path.exists():
-            return pd.read_parquet(path)
+            why = io.check_part(path, f"{self.run}:{kind}:{model}", index)
+            if why is None:
+                return pd.read_parquet(path)
+            self.say(f"batch {path.relative_to(self.out)}: {why}; simulating it again")
         frame = make()
         if path is not None:
             import pyarrow as pa
@@ -443,6 +449,7 @@ class Store:
             path.parent.mkdir(parents=True, exist_ok=True)
             table = pa.Table.from_pandas(frame, preserve_index=False)
             io.replace_atomic(path, lambda f: pq.write_table(table, f))
+            io.write_record(path, f"{self.run}:{kind}:{model}", index)
         return frame
 
 
@@ -808,7 +815,14 @@ def rare(distribution, out=None, models=None, method: str = "ce",
     run = Run(distribution, models=models, method=method, **settings)
     say = progress or (lambda s: None)
     folder = None if out is None else check_out(out, run)
-    store = Store(folder)
+    if folder is None:
+        return _rare(run, None, Store(None), say, simulator)
+    with io.RunLock(folder, "rare-event"):
+        digest = io.settings_digest(json.loads(json.dumps(run.settings())))
+        return _rare(run, folder, Store(folder, digest, say), say, simulator)
+
+
+def _rare(run: Run, folder: Path | None, store: Store, say, simulator) -> pd.DataFrame:
     rows, level_rows, proposals = [], [], {}
     for index, name in enumerate(run.models):
         res, lv, q = estimate_model(run, name, index, store, say, simulator)

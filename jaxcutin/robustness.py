@@ -82,6 +82,26 @@ def check_args(kind: str, levels: Sequence[float], draws: int, latency_mode: str
     return sorted(values)
 
 
+def latency_notes(kind: str, levels: Sequence[float], latency_mode: str = "constant"
+                  ) -> list[str]:
+    """Lines on constant latency levels that are not whole steps: what each became
+    (:func:`jaxcutin.perception.latency_steps`, half up) and, louder, levels that collapse
+    onto the same number of steps (the same run twice under two labels)."""
+    if kind != "latency" or latency_mode != "constant":
+        return []
+    notes = [n for v in levels if (n := percep.latency_note(perception_at(kind, v)))]
+    by: dict[int, list[float]] = {}
+    for v in levels:
+        by.setdefault(percep.latency_steps(v), []).append(v)
+    for d, same in by.items():
+        if len(same) > 1:
+            notes.append(f"warning: latency levels {', '.join(f'{v:g}' for v in same)} s all "
+                         f"run as {d} step{'s' if d != 1 else ''} ({d / percep.FREQ_HZ:g} s) "
+                         "at 10 Hz: their rows are the same run (levels a step, 0.1 s, "
+                         "apart differ)")
+    return notes
+
+
 def perception_at(kind: str, level: float, latency_mode: str = "constant") -> Perception:
     return Perception(**{KINDS[kind][0]: float(level)}, latency_mode=latency_mode)
 
@@ -99,6 +119,12 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     all_params = api.check_params(names, params)
     percep.check_seed(seed)
     say = progress or (lambda s: None)
+    for note in latency_notes(kind, levels, latency_mode):
+        if progress is None and note.startswith("warning"):
+            import warnings
+
+            warnings.warn(note, stacklevel=2)
+        say(note)
     bar = sys.stderr.isatty() if bar is None else bar
     tq = None
     runs = len(protocols) * len(levels)

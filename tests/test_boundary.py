@@ -138,3 +138,32 @@ def test_grid_cases_fall_on_the_side_their_outcome_says(grid_results, dbn_grid):
             for v, gv in g.groupby("lat_vel"):
                 hit = bd.inside(df, model, "jrc", ego, cut, v, gv["long_dist"])
                 assert (hit == gv["crash"].to_numpy()).all(), (model, ego, cut, v)
+
+
+def test_reg157_windows_are_flagged_and_the_avoidable_ttc_ignores_the_scans_phase(tmp_path):
+    """Reg157 crashes in windows a few mm wide, one every closing distance per step (1.39 m
+    at 60/10 km/h) past its main interval: a scan finds some of them by where its gaps fall,
+    so the largest crash TTC moved with the range's start (1 to 130 m against 1.1 to 130 m:
+    5.21 against 7.51 s at 0.3 m/s). They are flagged (narrow, zero width among them),
+    said in a line, and the avoidable TTC leaves them out: the same for both starts, to tol."""
+    said = {}
+    av = {}
+    for g0 in (1.0, 1.1):
+        lines = []
+        df = jaxcutin.boundary([(60, 10)], [0.3, 1.0], gap=(g0, 130), tol=0.01,
+                               models=["Reg157"], progress=lines.append)
+        said[g0] = lines
+        thin = df[df["narrow"]]
+        assert ((thin["crash_to_m"] - thin["crash_from_m"]) < df.attrs["coarse_step_m"]).all()
+        assert not df[~df["narrow"]].dropna(subset=["crash_from_m"]).empty
+        av[g0] = bd.avoidable_ttc(df).set_index("lat_vel")["avoidable_ttc_s"]
+        if g0 == 1.1:  # this phase hits a window at 104.27 m on both lines
+            assert thin["crash_from_m"].between(104.2, 104.3).all() and len(thin) == 2
+            assert df["crash_to_ttc_s"].max() > av[g0].max() + 2
+            assert any("2 narrow crash intervals" in s and "0 of zero width" not in s
+                       for s in lines), lines
+            bd.plot_avoidable_ttc(df[df["lat_vel"] == 0.3], tmp_path / "one.png")
+            assert (tmp_path / "one.png").stat().st_size > 0
+    dv = 50 / 3.6
+    assert np.abs(av[1.0] - av[1.1]).max() <= 2 * 0.01 / dv
+    assert av[1.0].loc[0.3] == pytest.approx(72.33 / dv, abs=0.01)

@@ -63,7 +63,7 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     [
         (["sweep", "--models", "FSM,Foo"], "unknown model 'Foo'"),
         (["sweep", "--scenario", "merge"],
-         "--scenario must be one of cut_in, cut_out, car_following; got 'merge'"),
+         "--scenario must be one of cut_in, cut_out, car_following, alks_cut_in; got 'merge'"),
         (["sweep", "--range", "medium"], "--range must be one of low, high, all; got 'medium'"),
         (["sweep", "--dtype", "float16"], "--dtype must be one of float64, float32"),
         (["sweep", "--protocol", "half"], "--protocol must be one of jrc, full"),
@@ -250,3 +250,35 @@ def test_one_case_out_into_a_missing_folder_is_an_error(tmp_path, capsys):
                      str(target)]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "nope").exists()
+
+
+@pytest.mark.slow
+def test_the_first_line_says_how_many_devices(tmp_path, cases_file):
+    """A batched command's first line names the devices its cases are split over: two
+    forced host devices say 2 (jaxcutin adds its own XLA flags to the user's)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    r = subprocess.run([sys.executable, "-m", "jaxcutin", "sweep", "--cases", str(cases_file),
+                        "--models", "RSS", "--out", str(tmp_path / "o")], capture_output=True,
+                       text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    first = r.stderr.splitlines()[0]
+    assert first.startswith("jaxcutin sweep:") and first.endswith("on 2 CPU devices"), first
+    one = subprocess.run([sys.executable, "-m", "jaxcutin", "boundary", "--pair", "60/10",
+                          "--lat-vel", "1.0", "--gap", "1:20", "--models", "RSS", "--out",
+                          str(tmp_path / "b")], capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr
+    first = one.stderr.splitlines()[0]  # one device: CPU here, a GPU where there is one
+    assert first.startswith("jaxcutin boundary:") and " on 1 " in first and \
+        first.endswith(" device"), first
+
+
+def test_top_level_help_lists_every_command(capsys):
+    """``jaxcutin --help`` formats every command's help (a bare % once broke it)."""
+    from jaxcutin import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for cmd in ("sweep", "reproduce", "montecarlo", "rare", "falsify", "robustness"):
+        assert cmd in text

@@ -48,8 +48,11 @@ def _run(out, cases=1500, chunk=500, **kw):
 
 
 def _files(out: Path) -> dict:
+    """Every file but the manifest (and the shared lock file a jax.distributed run's
+    processes may leave: the last to release it removes it where it can)."""
     return {p.relative_to(out).as_posix(): p.read_bytes()
-            for p in sorted(out.rglob("*")) if p.is_file() and p.name != "manifest.json"}
+            for p in sorted(out.rglob("*")) if p.is_file()
+            and p.name not in ("manifest.json", jaxcutin.io.RunLock.NAME)}
 
 
 def test_resume_skips_written_chunks_and_equals_a_clean_run(tmp_path, capsys):
@@ -70,6 +73,91 @@ def test_resume_skips_written_chunks_and_equals_a_clean_run(tmp_path, capsys):
     assert list(chunk["case"]) == list(range(1000, 1500))
     assert {"ego_kmh", "cut_in_kmh", "long_dist", "lat_vel", "crash", "ended_early"} <= set(
         chunk.columns)
+
+
+def test_damaged_truncated_and_foreign_chunks_are_recomputed(tmp_path):
+    """A rerun verifies every chunk it would skip against its record (rows, bytes,
+    SHA-256, the run and the index): a chunk truncated to half, one copied from another
+    chunk (with its record) and one without a record are recomputed, each named in a
+    line, and the files equal a clean run's."""
+    clean, hurt = tmp_path / "clean", tmp_path / "hurt"
+    _run(clean, cases=2000)
+    _run(hurt, cases=2000)
+    chunks = hurt / "chunks"
+    part = chunks / "part-00001.parquet"
+    part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])
+    (chunks / "part-00000.parquet").write_bytes((chunks / "part-00003.parquet").read_bytes())
+    (chunks / "_records" / "part-00000.json").write_text(
+        (chunks / "_records" / "part-00003.json").read_text())
+    (chunks / "_records" / "part-00002.json").unlink()
+    (hurt / "estimate.csv").unlink()
+    said = []
+    est = mc.montecarlo(2000, hurt, progress=said.append, bar=False, models=["RSS"],
+                        chunk=500)
+    lines = "\n".join(said)
+    assert "chunk chunks/part-00001.parquet: truncated" in lines, lines
+    assert "chunk chunks/part-00000.parquet: foreign" in lines, lines
+    assert "chunk chunks/part-00002.parquet: it has no record" in lines, lines
+    assert "resuming: 1 of 4 chunks already written" in lines, lines
+    assert _files(hurt) == _files(clean)
+    assert est.equals(pd.read_csv(clean / "estimate.csv"))
+    manifest = json.loads((hurt / "manifest.json").read_text())
+    assert manifest["chunks_done"] == [0, 1, 2, 3]
+    rec = manifest["chunk_records"]["00001"]
+    assert rec["rows"] == 500 and rec["bytes"] == (clean / "chunks" / "part-00001.parquet"
+                                                   ).stat().st_size
+    assert not [q for q in hurt.rglob(".*") if q.is_file()]  # no lock or temporary file
+    # the records keep out of a dataset read of the folder
+    assert len(pd.read_parquet(hurt / "chunks")) == 2000
+
+
+def test_a_second_run_into_a_locked_out_is_refused(tmp_path, capsys, monkeypatch):
+    """While a run holds --out, a second montecarlo (or rare) into it says so in one
+    line, exit 2, before anything compiles; the processes of one jax.distributed run share
+    the folder, and two of the same rank do not."""
+    out = tmp_path / "run"
+    out.mkdir()
+    monkeypatch.setattr(jaxcutin.api, "prepare", lambda *a, **k: pytest.fail("compiled"))
+    with jaxcutin.io.RunLock(out, "Monte Carlo"):
+        assert cli.main(["montecarlo", "--cases", "10", "--models", "RSS", "--out",
+                         str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "--out" in err and "is in use by another Monte Carlo run" in err, err
+        assert f"(process {os.getpid()})" in err and err.count("\n") == 1, err
+        with pytest.raises(jaxcutin.io.OutInUse):
+            mc.montecarlo(10, out, bar=False, models=["RSS"])
+    assert not (out / jaxcutin.io.RunLock.NAME).exists()  # removed on release
+    with jaxcutin.io.RunLock(out, "Monte Carlo", 0, 2):
+        jaxcutin.io.RunLock(out, "Monte Carlo", 1, 2).acquire().release()  # one run's
+        with pytest.raises(jaxcutin.io.OutInUse):
+            jaxcutin.io.RunLock(out, "Monte Carlo", 0, 2).acquire()  # another run's rank 0
+        with pytest.raises(jaxcutin.io.OutInUse):
+            jaxcutin.io.RunLock(out, "Monte Carlo").acquire()  # a single process
+    assert not list(out.iterdir())
+
+
+@pytest.mark.slow
+def test_a_second_process_into_a_running_out_exits_2(tmp_path):
+    """A real second `jaxcutin montecarlo` into the --out of one still running (in its
+    chunks): one line, exit 2."""
+    env = {**os.environ, "JAXCUTIN_NO_CACHE": "1"}
+    args = [sys.executable, "-m", "jaxcutin", "montecarlo", "--cases", "400000", "--chunk",
+            "2000", "--models", "RSS", "--out", str(tmp_path / "run")]
+    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             env=env)
+    try:
+        deadline = time.time() + 120
+        while not (tmp_path / "run" / "chunks" / "part-00000.parquet").exists() and \
+                time.time() < deadline:
+            time.sleep(0.05)
+        second = subprocess.run(args, capture_output=True, text=True, env=env)
+        assert first.poll() is None, "the first run ended before the second started"
+    finally:
+        first.kill()
+        first.wait()
+    assert second.returncode == 2, second.stderr
+    assert second.stderr.count("\n") == 1 and "is in use by another Monte Carlo run" in \
+        second.stderr, second.stderr
 
 
 def test_other_settings_into_the_same_out_are_refused(tmp_path):

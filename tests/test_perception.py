@@ -136,14 +136,39 @@ def test_the_noise_has_the_asked_spread():
     assert abs((t["perceived_cut_y_m"] - t["cut_y_m"]).std() / 0.2 - 1) < 0.15
 
 
-@pytest.mark.parametrize("latency_s, d", [(0.3, 3), (0.25, 2), (0.04, 0)])
+@pytest.mark.parametrize("latency_s, d", [(0.3, 3), (0.25, 3), (0.05, 1), (0.04, 0)])
 def test_constant_latency_reads_the_truth_d_steps_back(latency_s, d):
     t = _trace("CC_human_driver", perception=Perception(latency_s=latency_s), protocol="full")
-    # round half to even, as Python's round; the delay applied: less in the first d steps
+    # rounded half up to whole steps; the delay applied: less in the first d steps
     assert (t["latency_steps"] == np.minimum(t["step"], d)).all()
     for c in ("cut_x_m", "cut_y_m", "cut_vy_mps"):
         src = np.maximum(np.arange(len(t)) - d, 0)
         assert (t[f"perceived_{c}"].to_numpy() == t[c].to_numpy()[src]).all(), c
+
+
+def test_latency_is_rounded_half_up_and_says_what_it_became():
+    """Constant latency in whole steps, half up (Python's round made 0.05 s no delay and
+    0.15 and 0.25 s both 2 steps); a level that is not whole steps says what it became;
+    robustness levels that collapse onto the same steps are warned of."""
+    from jaxcutin import perception as percep
+    from jaxcutin import robustness as rob
+
+    got = {v: percep.latency_steps(v) for v in (0.0, 0.04, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3,
+                                                0.35, 0.45, 0.7, 1.25)}
+    assert got == {0.0: 0, 0.04: 0, 0.05: 1, 0.1: 1, 0.15: 2, 0.2: 2, 0.25: 3, 0.3: 3,
+                   0.35: 4, 0.45: 5, 0.7: 7, 1.25: 13}
+    assert percep.max_delay(Perception(latency_s=0.05), 10.0) == 1
+    assert Perception(latency_s=0.25).columns()["latency_delay_steps"] == 3.0
+    assert Perception(latency_s=0.25, latency_mode="poisson").steps() == pytest.approx(2.5)
+    assert percep.latency_note(Perception(latency_s=0.3)) is None
+    assert percep.latency_note(Perception(latency_s=0.3, latency_mode="poisson")) is None
+    note = percep.latency_note(Perception(latency_s=0.05))
+    assert note.startswith("latency 0.05 s is 0.5 steps at 10 Hz: it runs as 1 step (0.1 s")
+    assert rob.latency_notes("latency", [0.1, 0.2, 0.3]) == []
+    notes = rob.latency_notes("latency", [0.1, 0.15, 0.2, 0.3])
+    assert notes[0].startswith("latency 0.15 s is 1.5 steps") and len(notes) == 2
+    assert notes[1].startswith("warning: latency levels 0.15, 0.2 s all run as 2 steps")
+    assert rob.latency_notes("latency", [0.1, 0.15], "poisson") == []
 
 
 def test_poisson_latency_has_the_asked_mean():

@@ -19,13 +19,21 @@ PLUGIN = ROOT / "examples" / "plugin-model"
 
 @pytest.fixture(scope="module")
 def plugin_site(tmp_path_factory):
-    """The example plugin pip-installed into a folder of its own (not this venv)."""
+    """The example plugin pip-installed into a folder of its own (not this venv), from a
+    copy: setuptools builds in the source tree (build/, src/*.egg-info), and those stay out
+    of this one."""
+    import shutil
+
     site = tmp_path_factory.mktemp("plugin-site")
+    src = tmp_path_factory.mktemp("plugin-src") / "plugin-model"
+    shutil.copytree(PLUGIN, src, ignore=shutil.ignore_patterns("build", "*.egg-info",
+                                                               "__pycache__"))
     cmd = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-compile",
-           "--target", str(site), str(PLUGIN)]
+           "--target", str(site), str(src)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert list(site.glob("jaxcutin_example_model-*.dist-info"))
+    assert not (PLUGIN / "build").exists() and not list(PLUGIN.rglob("*.egg-info"))
     return site
 
 

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from scipy.special import ndtr
 
-from jaxcutin import api, rare
+from jaxcutin import api, io, rare
 from jaxcutin import distributions as dists
 from jaxcutin.cli import main
 
@@ -121,6 +121,46 @@ def test_resume_and_other_settings(dist, tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         rare.rare(dist, tmp_path / "r", models=["FSM"], simulator=lambda n: event,
                   level_size=500, budget=30_000)
+
+
+def test_damaged_batches_are_simulated_again(dist, tmp_path):
+    """A batch truncated to half, one without its record, one with a byte flipped and a
+    level's batch copied over another (with its record) are simulated again, each named in
+    a line; the files equal a clean run's; a second run into a held --out is refused; a
+    numpy dtype is recorded by its name."""
+    event = HalfSpace(dist, [0.0, 0.8, -0.6, 0.0], 3.0)
+    kw = dict(models=["FSM"], simulator=lambda n: event, level_size=500, budget=20_000)
+    clean, hurt = tmp_path / "clean", tmp_path / "hurt"
+    a = rare.rare(dist, clean, **kw)
+    rare.rare(dist, hurt, **kw)
+    samples = hurt / "samples" / "FSM"
+    parts = sorted(samples.glob("part-*.parquet"))
+    assert len(parts) >= 3
+    parts[0].write_bytes(parts[0].read_bytes()[: parts[0].stat().st_size // 2])
+    (samples / "_records" / f"{parts[1].stem}.json").unlink()
+    raw = bytearray(parts[2].read_bytes())
+    raw[len(raw) // 2] ^= 0xFF  # one byte flipped: the same size, another SHA-256
+    parts[2].write_bytes(bytes(raw))
+    levels = sorted((hurt / "levels" / "FSM").glob("part-*.parquet"))
+    levels[0].write_bytes(levels[-1].read_bytes())  # a level's batch over another's,
+    (levels[0].parent / "_records" / f"{levels[0].stem}.json").write_text(  # record too
+        (levels[-1].parent / "_records" / f"{levels[-1].stem}.json").read_text())
+    said = []
+    before = event.simulations
+    b = rare.rare(dist, hurt, progress=said.append, **kw)
+    lines = "\n".join(said)
+    assert f"batch samples/FSM/{parts[0].name}: truncated" in lines, lines
+    assert f"batch samples/FSM/{parts[1].name}: it has no record" in lines, lines
+    assert f"batch samples/FSM/{parts[2].name}: damaged" in lines, lines
+    assert f"batch levels/FSM/{levels[0].name}: foreign" in lines, lines
+    assert event.simulations - before == 4 * 500
+    pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
+    for p in sorted(clean.rglob("*.parquet")) + sorted(clean.rglob("_records/*.json")):
+        assert (hurt / p.relative_to(clean)).read_bytes() == p.read_bytes(), p
+    with io.RunLock(hurt, "rare-event"), pytest.raises(io.OutInUse, match="in use"):
+        rare.rare(dist, hurt, **kw)
+    run = rare.Run(dist, models=["FSM"], dtype=np.float32)
+    assert json.loads(json.dumps(run.settings()))["dtype"] == "float32"
 
 
 def test_mixture_fit_recovers_two_modes():
