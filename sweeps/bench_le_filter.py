@@ -1,22 +1,57 @@
-"""Benchmark of the DBN's LE filter alone: dense against moving window, batched.
+"""Benchmark of the DBN's LE filter per case: the DBN without shared tracks against
+CC_human_driver, per case-step, side by side in one process.
 
-    python sweeps/bench_le_filter.py [--cases 29970] [--slices 366] [--runs 3] [--dense]
+    python sweeps/bench_le_filter.py [--cases 4096,65536] [--runs 5] [--prepass]
+    python sweeps/bench_le_filter.py --window [--cases 128,1024] [--slices 366]
 
-Random evidence, vmapped over cases, scanned over slices; compile time apart;
-median of --runs. The dense filter (--dense) is slow: try it with --cases 2000.
+Cases are a Monte Carlo run's (``montecarlo.sample``, the uniform distribution: every
+case has a lateral track of its own, as in Monte Carlo, perception and rare-event
+runs). For each batch size each row compiles apart (``engine.prepare``, compilation
+cache off) and reports the median of ``--runs`` steady runs of the whole scan:
+``CC_human_driver`` (the baseline step) and ``DBN, no shared tracks`` (every case
+filters its own lateral track in the pre-pass); with ``--prepass`` also the pre-pass
+alone (``engine.prepasses``), per case-slice.
+
+``--window`` times the bare filters on random evidence instead, the DBN's window filter
+(vmapped ``window_update``) against the batched reformulation
+(:mod:`jaxcutin.lateral_evidence.batched`), alternating, after checking that the two
+agree bit for bit (batches of at least 128 cases: below that the vmapped filter's own
+last bits differ). A benchmark, not a test: the machine is shared, so compare rows of
+one run; ``uptime``'s load is printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from functools import partial
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+os.environ.setdefault("JAXCUTIN_NO_CACHE", "1")  # in-process compile times: no cache
 
-import jaxcutin  # noqa: F401  (float64)
-from jaxcutin.lateral_evidence import le_network as le
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcutin  # noqa: E402
+from jaxcutin import api, engine, montecarlo  # noqa: E402
+from jaxcutin.lateral_evidence import batched  # noqa: E402
+from jaxcutin.lateral_evidence import le_network as le  # noqa: E402
+from jaxcutin.models import dbn  # noqa: E402
+
+
+def load() -> str:
+    return "load " + " / ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def median_s(fn, runs: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def timed(fn, *args, runs: int):
@@ -24,38 +59,105 @@ def timed(fn, *args, runs: int):
     t = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    return compile_s, float(np.median(times))
+    return compile_s, median_s(lambda: jax.block_until_ready(compiled(*args)), runs)
+
+
+def _cases(n: int, name: str):
+    scn = jaxcutin.scenarios.get("cut_in")
+    frame = montecarlo.sample(0, 0, n, "uniform", montecarlo.default_ranges())
+    frame = scn.case_frame(cases=frame)
+    m = jaxcutin.models.get(name)
+    cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
+    return scn, m, api._with_protocol(cases, "jrc")
+
+
+def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
+    rows = []
+    for name in ("CC_human_driver", "DBN"):
+        scn, m, cases = _cases(n, name)
+        static = scn.static(cases)
+        steps = scn.n_steps(static)
+        engine._COMPILED.clear()
+        t0 = time.perf_counter()
+        execute = engine.prepare(scn, m, cases, m.params_cls(), share=False)
+        compile_s = time.perf_counter() - t0
+        run_s = median_s(lambda ex=execute: ex()["crash"].block_until_ready(), runs)
+        label = name if m.prepass is None else f"{name}, no shared tracks"
+        rows.append({"what": label, "compile_s": compile_s, "run_s": run_s,
+                     "ns": 1e9 * run_s / (n * steps)})
+        if prepass and m.prepass is not None:  # the pre-pass alone
+            p = engine.broadcast_params(m.params_cls(), n)
+            pre = jax.jit(partial(engine.prepasses, scn, m, static))
+            comp, run = timed(pre, p, cases, runs=runs)
+            rows.append({"what": f"{name} pre-pass alone", "compile_s": comp, "run_s": run,
+                         "ns": 1e9 * run / (n * steps)})
+    cc = rows[0]["ns"]
+    for r in rows:
+        r["x_cc"] = r["ns"] / cc
+    return rows
+
+
+def bench_window(n: int, slices: int, runs: int) -> None:
+    """The bare filters on random evidence (arbitrary jumps: mostly restarts)."""
+    p = dbn.DBNParams()
+    c, s = dbn.network(p)
+    t = batched.fast_tables(jax.tree.map(np.asarray, c), s, dbn.GRID)
+    factors = le.sigmoid_factors(p, dbn.GRID)
+    rng = np.random.default_rng(0)
+    e_dy0 = jnp.asarray(rng.integers(0, len(dbn.GRID.dy0_mess), (n, slices)), jnp.int32)
+    e_v = jnp.asarray(rng.integers(0, len(dbn.GRID.v_mess), (n, slices)), jnp.int32)
+
+    def one(ed, ev):
+        def body(w, xs):
+            w, p_le = le.window_update(s, c, w, *xs, factors)
+            return w, p_le
+        started = jnp.arange(slices) > 0
+        return jax.lax.scan(body, le.window_start(s, jnp.float64), (started, ed, ev))[1]
+
+    p2 = jnp.broadcast_to(factors[0][:, None], (len(dbn.GRID.dy0), n))
+    p1 = jnp.broadcast_to(factors[1][:, None], (len(dbn.GRID.v), n))
+    fns = {"window filter (vmapped window_update)": jax.jit(jax.vmap(one)),
+           "batched (cases on the minor axis)":
+               jax.jit(lambda a, b: batched.run(t, jnp.float64, a.T, b.T, p2, p1)[0].T)}
+    compiled, times = {}, {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        compiled[name] = fn.lower(e_dy0, e_v).compile()
+        print(f"{name}: compile {time.perf_counter() - t0:.2f} s")
+        times[name] = []
+    a, b = (np.asarray(f(e_dy0, e_v)) for f in compiled.values())
+    assert np.array_equal(a.view(np.int64), b.view(np.int64)), "not bit for bit"
+    for _ in range(runs):  # alternating: the same load for both
+        for name, f in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(e_dy0, e_v))
+            times[name].append(time.perf_counter() - t0)
+    for name, ts in times.items():
+        print(f"{name}: {np.median(ts) / (n * slices) * 1e9:.0f} ns per case-slice, median of "
+              f"{runs} ({n:,} cases x {slices} slices; bit for bit equal)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=29_970)
+    ap.add_argument("--cases", default="4096,65536", help="batch sizes, comma-separated")
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--prepass", action="store_true", help="also the DBN's pre-pass alone")
+    ap.add_argument("--window", action="store_true", help="the bare filters instead")
     ap.add_argument("--slices", type=int, default=366)
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--dense", action="store_true", help="also time the dense filter")
     a = ap.parse_args()
-    grid = le.LEGrid()
-    c = le.cpts(le.LEParams(), grid)
-    s = le.support(jax.tree.map(np.asarray, c))
-    rng = np.random.default_rng(0)
-    e_dy0 = jnp.asarray(rng.integers(0, len(grid.dy0_mess), (a.cases, a.slices)))
-    e_v = jnp.asarray(rng.integers(0, len(grid.v_mess), (a.cases, a.slices)))
-    steps = a.cases * a.slices
-    window = jax.jit(jax.vmap(lambda x, y: le.window_sequence(s, c, x, y)))
-    comp, run = timed(window, e_dy0, e_v, runs=a.runs)
-    print(f"window {s.dy0_size} x {s.v_size}: compile {comp:.2f} s, run {run:.3f} s, "
-          f"{run / steps * 1e9:.0f} ns per case-slice ({a.cases:,} cases x {a.slices} slices)")
-    if a.dense:
-        dense = jax.jit(jax.vmap(lambda x, y: le.filter_sequence(c, x, y)[1]))
-        comp, run = timed(dense, e_dy0, e_v, runs=a.runs)
-        print(f"dense {len(grid.dy0)} x {len(grid.v)}: compile {comp:.2f} s, run {run:.3f} s, "
-              f"{run / steps * 1e9:.0f} ns per case-slice")
+    print(f"{load()} (start); JAX {jax.__version__}, {os.cpu_count()} CPUs")
+    if a.window:
+        for n in (int(x) for x in a.cases.split(",")):
+            bench_window(n, a.slices, a.runs)
+        print(f"{load()} (end)")
+        return
+    print("| cases | what | compile | run (median) | ns per case-step | x CC_human_driver |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for n in (int(x) for x in a.cases.split(",")):
+        for r in bench_cases(n, a.runs, a.prepass):
+            print(f"| {n:,} | {r['what']} | {r['compile_s']:.1f} s | {r['run_s']:.3f} s | "
+                  f"{r['ns']:.0f} | {r['x_cc']:.1f} |", flush=True)
+    print(f"{load()} (end)")
 
 
 if __name__ == "__main__":
