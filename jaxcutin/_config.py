@@ -87,3 +87,15 @@ def configure_jax() -> None:
             "jaxcutin before using JAX, or set XLA_FLAGS=" + ISA_FLAG,
             stacklevel=3,
         )
+
+
+def code_sha256() -> str:
+    """A SHA-256 of the package's source files (every ``jaxcutin/**/*.py``, in path
+    order), the first 16 hex digits: what fixes a run's numbers besides its settings."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]

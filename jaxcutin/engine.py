@@ -29,6 +29,7 @@ The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -532,12 +533,35 @@ def broadcast_params(params, n: int, dtype=np.float64):
     return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, dtype), (n,)).copy(), params)
 
 
-_COMPILED: dict = {}
+class _Programs(OrderedDict):
+    """The compiled programs of this process, the most recently used last; at most
+    :data:`MAX_PROGRAMS` are kept (each holds its executable's memory)."""
+
+    def get(self, key, default=None):
+        fn = super().get(key, default)
+        if fn is not None:
+            self.move_to_end(key)
+        return fn
+
+    def __setitem__(self, key, fn):
+        super().__setitem__(key, fn)
+        while len(self) > MAX_PROGRAMS:
+            self.popitem(last=False)
+
+
+MAX_PROGRAMS = 32
+_COMPILED: _Programs = _Programs()
+SHARE_MAX = 0.5  # a pre-pass is shared when its distinct tracks are at most this share
 
 
 def bucket_cases(n: int) -> int:
-    """Batch size to compile for: small batches are padded to a power of two (at least 8)."""
-    return n if n > 4096 else max(8, 1 << (n - 1).bit_length())
+    """Batch size to compile for: small batches are padded to a power of two (at least 8),
+    larger ones (over 4,096) to a multiple of a sixteenth of their octave (at most 6 %
+    padding; 29,970 grid cases run as 30,720), so that nearby sizes share a program."""
+    if n <= 4096:
+        return max(8, 1 << (n - 1).bit_length())
+    step = 1 << (n.bit_length() - 5)
+    return -(-n // step) * step
 
 
 def _pad(tree, n_pad: int):
@@ -620,13 +644,15 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     Parameters are broadcast to per-case arrays, small batches are padded to a bucket
     (:func:`bucket_cases`), and the compiled program is cached by the scenario, the
     model, the scenario's static configuration, the batch bucket, the dtype and the
-    parameter structure. A model's pre-pass runs once per distinct track
-    (:func:`share_tracks`; ``share=False``: once per case). ``min_cases``: pad to at
-    least that many cases, so that batches of several sizes share one compiled program
-    (a Monte Carlo run's last chunk, bisection steps). ``perception``: the perceived
-    watched vehicle of these cases (:func:`perceive`; None: the model reads the exact
-    state); a pre-pass then reads each case's perceived track. The
-    function returns the outcome arrays (a dict of ``(n,)``) for the real cases only,
+    parameter structure (at most :data:`MAX_PROGRAMS` kept). A model's pre-pass runs once
+    per distinct track (:func:`share_tracks`) where at most :data:`SHARE_MAX` of the
+    padded cases have tracks of their own, else (and with ``share=False``) once per case:
+    the same numbers, bit for bit, and one program whatever the count of distinct tracks.
+    ``min_cases``: pad to at least that many cases, so that batches of several sizes
+    share one compiled program (a Monte Carlo run's last chunk, bisection steps).
+    ``perception``: the perceived watched vehicle of these cases (:func:`perceive`;
+    None: the model reads the exact state); a pre-pass then reads each case's perceived
+    track. The function returns the outcome arrays (a dict of ``(n,)``) for the real cases only,
     and with ``trace`` also the rows (a dict of ``(n, steps)``).
     """
     params = model.params_cls() if params is None else params
@@ -642,6 +668,10 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     shared, n_shared = None, 0
     if model.prepass is not None and share and q is None:
         first, index = share_tracks(scn, model, p, c)
+        # where most tracks differ (continuous lateral speeds) sharing saves little, and
+        # the program's shape would follow the count of distinct tracks
+        share = len(first) <= SHARE_MAX * n_pad
+    if share and model.prepass is not None and q is None:
         n_shared = bucket_cases(len(first))
         first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
         shared = (jax.tree.map(lambda x: x[first], p), jax.tree.map(lambda x: x[first], c),
@@ -657,12 +687,127 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
            None if q is None else jax.tree.map(lambda x: (np.shape(x), x.dtype.name), q))
     fn = _COMPILED.get(key)
     if fn is None:
-        fn = _COMPILED[key] = _run.lower(*static, p, c, shared, q).compile()
+        fn = _COMPILED[key] = _compile(static, (p, c, shared, q))
 
     def execute():
         return jax.tree.map(lambda x: x[:n], fn(p, c, shared, q))
 
     return execute
+
+
+# ---- programs traced once: exported (StableHLO) beside the compilation cache -----------
+#
+# JAX's persistent cache keeps compiled programs, but every process still traces and
+# lowers its programs before it can look one up: about a second a model. A built-in
+# model's program is also written, as traced, to ``programs/`` in the cache folder
+# (jax.export, keyed by the package's code hash, JAX's version, the flags and every
+# static input and shape), and read back instead of tracing. The compiled program is the
+# one a trace would give (XLA compiles the same module); plugins trace every time.
+
+EXPORT_FORMAT = 1
+
+
+def _package_function(f) -> bool:
+    f = getattr(f, "func", f)  # functools.partial
+    return f is None or (getattr(f, "__module__", None) or "").startswith("jaxcutin.")
+
+
+def _built_in(scn, model: SafetyModel) -> bool:
+    fields = [getattr(model, f.name) for f in dataclasses.fields(model)]
+    fns = [f for f in fields if callable(f)] + list(model.checks.values())
+    return (type(scn).__module__.startswith("jaxcutin.scenarios.")
+            and all(_package_function(f) for f in fns))
+
+
+def _function_name(f) -> str:
+    f = getattr(f, "func", f)
+    return f"{getattr(f, '__module__', '?')}.{getattr(f, '__qualname__', repr(f))}"
+
+
+def _describe_model(model: SafetyModel) -> tuple:
+    """Every field of ``model`` that its trace depends on: functions by name (a variant
+    made with ``dataclasses.replace`` differs from the original), the rest by value."""
+    out = []
+    for f in dataclasses.fields(model):
+        v = getattr(model, f.name)
+        if isinstance(v, dict):
+            v = tuple(sorted((k, _function_name(fn)) for k, fn in v.items()))
+        elif callable(v):
+            v = _function_name(v)
+        out.append((f.name, repr(v)))
+    return tuple(out)
+
+
+@functools.cache
+def _code_hash() -> str:
+    from ._config import code_sha256
+
+    return code_sha256()
+
+
+def _export_path(static, leaves, in_tree):
+    """Where the exported program of these inputs lives (None: not cached)."""
+    import os
+
+    from ._config import cache_dir
+
+    folder = cache_dir()
+    scn, model, scn_static, trace = static
+    if (folder is None or jax.local_device_count() > 1 or type(ops.current()) is not ops.Exact
+            or not _built_in(scn, model)):
+        return None
+    import jaxlib
+
+    desc = repr((EXPORT_FORMAT, _code_hash(), jaxlib.__version__, jax.default_backend(),
+                 os.environ.get("XLA_FLAGS", ""), jax.config.jax_enable_x64, scn.name,
+                 type(scn).__qualname__, _describe_model(model), scn_static, trace, str(in_tree),
+                 [(np.shape(x), x.dtype.name) for x in leaves]))
+    return folder / "programs" / f"{hashlib.sha256(desc.encode()).hexdigest()[:32]}.jaxexport"
+
+
+def _load_exported(path):
+    from jax import export
+
+    try:
+        return export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # missing, damaged or foreign: traced anew (and written over)
+        return None
+
+
+def _export(static, leaves, in_tree, path):
+    import os
+    import tempfile
+
+    from jax import export
+
+    def flat(*xs):
+        return _run(*static, *jax.tree.unflatten(in_tree, xs))
+
+    exp = export.export(jax.jit(flat))(
+        *[jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves])
+    with contextlib.suppress(OSError):  # a read-only cache: the program still runs
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")  # then renamed: whole
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(exp.serialize())
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return exp
+
+
+def _compile(static, args):
+    """The compiled :func:`_run` of ``args = (params, cases, shared, q)``: from its
+    exported trace where one is cached, else traced (and exported, where it can be)."""
+    leaves, in_tree = jax.tree.flatten(args)
+    path = _export_path(static, leaves, in_tree)
+    if path is None:
+        return _run.lower(*static, *args).compile()
+    exp = _load_exported(path) or _export(static, leaves, in_tree, path)
+    compiled = jax.jit(exp.call).lower(*leaves).compile()
+    return lambda *a: compiled(*jax.tree.leaves(a))
 
 
 def run(scn, model: SafetyModel, cases, params=None, trace: bool = False):

@@ -13,6 +13,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from . import scenarios
@@ -71,9 +72,57 @@ def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
     return path
 
 
+_CSV_SPECIAL = (",", '"', "\n", "\r")
+
+
+def _csv_column(col: pd.Series) -> list[str] | None:
+    """The column's fields exactly as ``to_csv`` writes them, or None where it is not a
+    plain column (pandas then writes the frame itself). Floats: numpy's shortest
+    round-trip text, as pandas itself formats them (``astype(str)``), NaN empty. Each
+    distinct value is formatted once (results repeat their grid values)."""
+    if not isinstance(col.dtype, np.dtype):  # extension types: pandas' own text
+        return None
+    values = col.to_numpy()
+    kind = values.dtype.kind
+    if not (kind in "iub" or (kind == "f" and values.dtype.itemsize in (4, 8)) or kind == "O"):
+        return None
+    if kind == "f":  # by bit pattern: -0.0 is written apart from 0.0
+        bits = np.ascontiguousarray(values).view(np.int64 if values.itemsize == 8 else np.int32)
+        codes, uniques = pd.factorize(bits)
+        uniques = np.asarray(uniques).view(values.dtype)
+        text = uniques.astype(str).astype(object)
+        text[np.isnan(uniques)] = ""
+        return text[codes].tolist()
+    codes, uniques = pd.factorize(values, use_na_sentinel=False)
+    uniques = np.asarray(uniques)
+    if kind == "O":
+        if not all(type(v) is str and v and not any(c in v for c in _CSV_SPECIAL)
+                   for v in uniques):
+            return None
+        return uniques.astype(object)[codes].tolist()
+    return uniques.astype(str).astype(object)[codes].tolist()
+
+
+def csv_text(df: pd.DataFrame) -> str:
+    """``df.to_csv(index=False)``, byte for byte (tested), several times faster for the
+    plain frames results are (numbers, booleans, simple strings): a sweep writes about
+    150,000 rows in 141 files. Anything else is left to pandas."""
+    names = [str(c) for c in df.columns]
+    cols = [_csv_column(df.iloc[:, j]) for j in range(len(names))] if len(names) > 1 else [None]
+    if any(c is None for c in cols) or any(not n or any(ch in n for ch in _CSV_SPECIAL)
+                                           for n in names):
+        return df.to_csv(index=False, lineterminator="\n")
+    lines = [",".join(names)]
+    lines.extend(map(",".join, zip(*cols, strict=True)))
+    return "\n".join(lines) + "\n"
+
+
 def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Path:
-    """``df.to_csv(path)`` through a temporary file and a rename."""
-    return replace_atomic(path, lambda f: df.to_csv(f, index=False, **kwargs), mode="w")
+    """``df.to_csv(path)`` through a temporary file and a rename (:func:`csv_text` where
+    no ``to_csv`` options are given)."""
+    if kwargs:
+        return replace_atomic(path, lambda f: df.to_csv(f, index=False, **kwargs), mode="w")
+    return replace_atomic(path, lambda f: f.write(csv_text(df)), mode="w")
 
 
 def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in") -> int:
@@ -120,17 +169,12 @@ def code_version() -> dict:
     of its source files (every ``jaxcutin/**/*.py``, in path order) and JAX's version. A
     resumable run (Monte Carlo, rare events) records it and refuses to mix its files with
     those of other code."""
-    import hashlib
-
     import jax
 
     from . import __version__
+    from ._config import code_sha256
 
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
-    return {"package": __version__, "code_sha256": h.hexdigest()[:16], "jax": jax.__version__}
+    return {"package": __version__, "code_sha256": code_sha256(), "jax": jax.__version__}
 
 
 def check_run_out(out, settings: dict, what: str) -> Path:
@@ -152,3 +196,161 @@ def check_run_out(out, settings: dict, what: str) -> Path:
         raise ValueError(f"--out {str(out)!r} is not empty and holds no {what} run; "
                          "choose a new or empty folder")
     return check_out_dir(out)
+
+
+# ---- resumable runs: each chunk's record, and one run per folder ----------------------------
+
+RECORDS = "_records"  # beside a run's part files; "_" keeps it out of pyarrow's dataset reads
+
+
+def settings_digest(settings: dict) -> str:
+    """A short SHA-256 of a run's settings (JSON-able): the run a chunk's record belongs to."""
+    import hashlib
+    import json
+
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def record_path(part: Path) -> Path:
+    """Where a part file's record lives: ``{folder}/_records/{stem}.json``."""
+    return part.parent / RECORDS / f"{part.stem}.json"
+
+
+def write_record(part: Path, run: str, index: int) -> dict:
+    """Record ``part`` (just written): its run's digest, its index, its row count, size
+    and SHA-256, atomically in :func:`record_path`. Returns the record."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    rec = {"run": run, "index": int(index), "rows": int(pq.ParquetFile(part).metadata.num_rows),
+           "bytes": part.stat().st_size, "sha256": file_sha256(part)}
+    replace_atomic(record_path(part), lambda f: f.write(json.dumps(rec, sort_keys=True) + "\n"),
+                   mode="w")
+    return rec
+
+
+def read_record(part: Path) -> dict | None:
+    import json
+
+    try:
+        rec = json.loads(record_path(part).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def check_part(part: Path, run: str, index: int, rows: int | None = None) -> str | None:
+    """Why the part file ``part`` cannot be reused by run ``run`` as chunk ``index`` (None:
+    it can): no record, another run's or chunk's record, a size, SHA-256 or row count that
+    differs from the record (or from ``rows``, the rows the chunk must hold)."""
+    rec = read_record(part)
+    if rec is None:
+        return "it has no record (written by an interrupted run or another tool)"
+    if rec.get("run") != run or rec.get("index") != index:
+        return "foreign: its record belongs to another run or chunk"
+    size = part.stat().st_size
+    if size != rec.get("bytes"):
+        what = "truncated" if size < (rec.get("bytes") or 0) else "damaged"
+        return f"{what}: {size:,} bytes, its record says {rec.get('bytes'):,}"
+    if file_sha256(part) != rec.get("sha256"):
+        return "damaged: its SHA-256 differs from its record"
+    if rows is not None and rec.get("rows") != rows:
+        return f"foreign: {rec.get('rows'):,} rows where the chunk holds {rows:,}"
+    return None
+
+
+class OutInUse(ValueError):
+    """Another process runs into the same ``--out``."""
+
+
+class RunLock:
+    """One run per ``--out``: an ``fcntl.flock`` on ``out/.jaxcutin.lock``, exclusive for a
+    single process; the processes of one ``jax.distributed`` run (``count`` > 1) share it,
+    each holding ``.jaxcutin.lock.{rank}`` exclusively. A second run into the folder gets
+    :class:`OutInUse` naming the holder's process id. The lock files are removed on release
+    (the shared one by the last process that can take it alone)."""
+
+    NAME = ".jaxcutin.lock"
+
+    def __init__(self, out, what: str, rank: int = 0, count: int = 1):
+        self.out, self.what, self.rank, self.count = Path(out), what, int(rank), int(count)
+        self._held: list[tuple[int, Path]] = []
+
+    def _take(self, path: Path, exclusive: bool) -> None:
+        import fcntl
+
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            try:
+                fcntl.flock(fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.read(fd, 64).decode(errors="replace").strip()
+                os.close(fd)
+                self.release()
+                by = f" (process {holder})" if holder else ""
+                raise OutInUse(f"--out {str(self.out)!r} is in use by another {self.what} "
+                               f"run{by}: one run at a time per folder; wait for it to end or "
+                               "choose another --out") from None
+            except OSError:  # a file system without locks (ENOLCK): run unguarded
+                os.close(fd)
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+                return
+            try:
+                same = os.fstat(fd).st_ino == os.stat(path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # a finishing run removed the file after we opened it: again
+        if exclusive:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        self._held.append((fd, path))
+
+    def acquire(self) -> RunLock:
+        if self.count > 1:
+            self._take(self.out / self.NAME, exclusive=False)
+            self._take(self.out / f"{self.NAME}.{self.rank}", exclusive=True)
+        else:
+            self._take(self.out / self.NAME, exclusive=True)
+        return self
+
+    def release(self) -> None:
+        import fcntl
+
+        while self._held:
+            fd, path = self._held.pop()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # alone now: remove the file
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+            except BlockingIOError:
+                pass  # other processes of the run still hold it
+            finally:
+                os.close(fd)
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def check_unlocked(out, what: str, rank: int = 0, count: int = 1) -> None:
+    """Raise :class:`OutInUse` now (before anything compiles) where another run holds
+    ``out``; nothing is kept locked."""
+    if Path(out).is_dir():
+        RunLock(out, what, rank, count).acquire().release()

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.special import ndtr, stdtrit
 
 Z95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 
@@ -27,6 +26,8 @@ def wilson(crashes, cases, z: float = Z95) -> tuple[float, float]:
 
 def _t_over_z(z: float, k: int) -> float:
     """The t quantile with ``k - 1`` degrees of freedom at ``z``'s level, over ``z``."""
+    from scipy.special import ndtr, stdtrit  # here: scipy costs every command's start
+
     return float(stdtrit(k - 1, ndtr(z))) / z if k > 1 else 1.0
 
 

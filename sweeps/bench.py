@@ -1,7 +1,7 @@
 """Benchmark: every model's speed on the reference grids, its limit, and whole commands.
 
     python sweeps/bench.py                  # the full table (about 4 minutes on 2 cores)
-    python sweeps/bench.py --update-readme  # the same, written into README.md's Performance
+    python sweeps/bench.py --update-readme  # the same, written into docs/performance.md
     python sweeps/bench.py --quick          # steady state only: no limits, no commands
     python sweeps/bench.py --dtype float32 --runs 5
     python sweeps/bench.py --agreement      # float32 against float64, case by case
@@ -196,29 +196,56 @@ _WRAPPER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
             "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
 
-def _run_command(args: list[str], env: dict) -> tuple[float, float]:
-    """``(seconds, peak resident MB)`` of one run of ``jaxcutin ARGS`` in a fresh process."""
-    out = subprocess.run([sys.executable, "-c", _WRAPPER, sys.executable, "-m", "jaxcutin",
-                          *args], check=True, capture_output=True, text=True, env=env)
+# the baseline's package from another checkout (``--baseline DIR``), not the installed one
+_FROM_TREE = ("import runpy, sys; sys.meta_path = [f for f in sys.meta_path "
+              "if 'editable' not in repr(f).lower()]; sys.path.insert(0, {tree!r}); "
+              "sys.argv = ['jaxcutin', *sys.argv[1:]]; "
+              "runpy.run_module('jaxcutin', run_name='__main__')")
+
+
+def _jaxcutin(tree: str | None) -> list[str]:
+    """The command line that runs ``jaxcutin`` from ``tree`` (None: this checkout)."""
+    if tree is None:
+        return [sys.executable, "-m", "jaxcutin"]
+    return [sys.executable, "-c", _FROM_TREE.format(tree=str(Path(tree).resolve()))]
+
+
+def _run_command(args: list[str], env: dict, tree: str | None = None,
+                 prefix: list[str] | None = None) -> tuple[float, float]:
+    """``(seconds, peak resident MB)`` of one run of ``jaxcutin ARGS`` (or ``prefix ARGS``)
+    in a fresh process."""
+    cmd = (prefix or _jaxcutin(tree)) + list(args)
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, *cmd], check=True,
+                         capture_output=True, text=True, env=env,
+                         cwd=str(tree) if tree and prefix else None)
     seconds, kb = out.stdout.split()[-2:]
     return float(seconds), float(kb) / 1024
 
 
-def bench_command(args: list[str], repeats: int) -> dict:
+def bench_command(args: list[str], repeats: int, trees=(None,), warm_only: bool = False,
+                  prefix: list[str] | None = None) -> dict:
     """Wall time of a whole ``jaxcutin`` command, cold (an empty compilation cache) then
     warm (again, with the cache the cold run filled), median of ``repeats``, and the
-    largest peak memory. ``args`` may hold ``{out}`` for a fresh folder."""
-    cold, warm, rss = [], [], 0.0
+    largest peak memory, for each checkout of ``trees`` (None: this one; a path: the
+    baseline), the checkouts taking turns so that the machine's load falls on both.
+    ``args`` may hold ``{out}`` for a fresh folder."""
+    res = {t: {"cold": [], "warm": [], "rss": 0.0} for t in trees}
     for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
-            env.pop("JAXCUTIN_NO_CACHE", None)
-            for runs, tag in ((cold, "cold"), (warm, "warm")):
-                t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env)
-                runs.append(t)
-                rss = max(rss, mb)
-    return {"cold_s": float(np.median(cold)), "warm_s": float(np.median(warm)),
-            "warm_s_min": min(warm), "peak_mb": rss}
+        for tree in trees:
+            with tempfile.TemporaryDirectory() as tmp:
+                env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
+                env.pop("JAXCUTIN_NO_CACHE", None)
+                for tag in (("warm",) if warm_only else ("cold", "warm")):
+                    t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env,
+                                         tree, prefix)
+                    res[tree][tag].append(t)
+                    res[tree]["rss"] = max(res[tree]["rss"], mb)
+    out = {}
+    for tree, r in res.items():
+        out[tree] = {"cold_s": float(np.median(r["cold"])) if r["cold"] else float("nan"),
+                     "warm_s": float(np.median(r["warm"])), "warm_s_min": min(r["warm"]),
+                     "peak_mb": r["rss"]}
+    return out if len(trees) > 1 else out[trees[0]]
 
 
 def agreement(models) -> pd.DataFrame:
@@ -297,15 +324,69 @@ def markdown(mach: dict, peaks: dict | None, df: pd.DataFrame, lim: pd.DataFrame
                   f"{peaks['stream_l2_gbs']:.0f} GB/s with the arrays in L2 cache, "
                   f"{peaks['stream_dram_gbs']:.1f} GB/s from main memory."]
     if cmds:
-        lines += ["", "| command | cold (empty cache) | warm | peak memory |",
-                  "| --- | --- | --- | --- |"]
-        for name, r in cmds.items():
-            lines.append(f"| `{name}` | {r['cold_s']:.1f} s | {r['warm_s']:.1f} s "
-                         f"(min {r['warm_s_min']:.1f} s) | {r['peak_mb']:,.0f} MB |")
+        lines += ["", commands_markdown(cmds)]
     return "\n".join(lines) + "\n"
 
 
-def update_readme(text: str, path: Path = ROOT / "README.md", begin: str = BEGIN,
+def _cell(r: dict, key: str) -> str:
+    return "" if np.isnan(r[key]) else f"{r[key]:.1f} s"
+
+
+def commands_markdown(cmds: dict, baseline: str | None = None) -> str:
+    """Whole commands: cold, warm and peak memory, beside the baseline's where measured."""
+    if baseline is None:
+        lines = ["| command | cold (empty cache) | warm | peak memory |",
+                 "| --- | --- | --- | --- |"]
+        for name, r in cmds.items():
+            lines.append(f"| `{name}` | {_cell(r, 'cold_s')} | {_cell(r, 'warm_s')} "
+                         f"(min {r['warm_s_min']:.1f} s) | {r['peak_mb']:,.0f} MB |")
+        return "\n".join(lines)
+    lines = [f"| command | baseline ({baseline}) cold | warm | peak | now cold | warm | peak |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in cmds.items():
+        b, n = r[baseline], r[None]
+        lines.append(f"| `{name}` | {_cell(b, 'cold_s')} | {_cell(b, 'warm_s')} | "
+                     f"{b['peak_mb']:,.0f} MB | {_cell(n, 'cold_s')} | {_cell(n, 'warm_s')} | "
+                     f"{n['peak_mb']:,.0f} MB |")
+    return "\n".join(lines)
+
+
+def _pytest_prefix(tree: str | None) -> list[str]:
+    """The fast tier's command line in ``tree`` (None: this checkout)."""
+    run = "import sys, pytest; sys.exit(pytest.main(sys.argv[1:]))"
+    if tree is not None:
+        run = ("import sys; sys.meta_path = [f for f in sys.meta_path if 'editable' not in "
+               f"repr(f).lower()]; sys.path.insert(0, {str(Path(tree).resolve())!r}); " + run)
+    return [sys.executable, "-c", run]
+
+
+def whole_commands(a) -> dict:
+    """``--commands``: the sweep, reproduce, Monte Carlo and the fast tier, each in fresh
+    processes, here and (with ``--baseline``) in the baseline's checkout, taking turns."""
+    trees = (a.baseline, None) if a.baseline else (None,)
+    cmds = {}
+    sweep = ["sweep", "--range", "all", "--models", "all", "--out", "{out}"]
+    cmds["jaxcutin sweep --range all --models all --out DIR"] = bench_command(
+        sweep, a.cli_repeats, trees)
+    cmds["jaxcutin reproduce --out DIR"] = bench_command(["reproduce", "--out", "{out}"],
+                                                         a.cli_repeats, trees)
+    if a.montecarlo:
+        mc = ["montecarlo", "--cases", str(a.montecarlo), "--models", "all", "--out", "{out}"]
+        cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all"] = bench_command(
+            mc, 1, trees, warm_only=True)
+    if a.tests:
+        fast = ["-m", "not slow", "-q", "-p", "no:cacheprovider", "tests"]
+        by_tree = {}
+        for tree in trees:
+            r = bench_command(fast, 1, (tree,), prefix=_pytest_prefix(tree))
+            by_tree[tree] = r
+        cmds["pytest -m 'not slow'"] = by_tree if len(trees) > 1 else by_tree[None]
+    for k, v in cmds.items():
+        print(k, v, flush=True)
+    return cmds
+
+
+def update_readme(text: str, path: Path = ROOT / "docs" / "performance.md", begin: str = BEGIN,
                   end: str = END) -> None:
     readme = path.read_text()
     if begin not in readme or end not in readme:
@@ -325,12 +406,38 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="steady state only")
     ap.add_argument("--cli-repeats", type=int, default=2)
     ap.add_argument("--update-readme", action="store_true",
-                    help="write the table into README.md (between its bench markers)")
+                    help="write the table into docs/performance.md (between its bench markers)")
     ap.add_argument("--agreement", action="store_true", help="float32 against float64")
     ap.add_argument("--dbn-params", help="JSON file of DBN parameters (e.g. slices 15)")
+    ap.add_argument("--commands", action="store_true",
+                    help="whole commands only: sweep, reproduce (and --montecarlo, --tests)")
+    ap.add_argument("--baseline", metavar="DIR",
+                    help="with --commands: the same beside a checkout of the baseline, e.g. "
+                         "`git worktree add --detach ../base main`")
+    ap.add_argument("--montecarlo", type=int, default=0, metavar="N",
+                    help="with --commands: `montecarlo --cases N --models all`, warm cache")
+    ap.add_argument("--tests", action="store_true",
+                    help="with --commands: the fast tier, empty cache then warm")
     a = ap.parse_args()
     if a.runs < 1:
         ap.error("--runs must be >= 1")
+    if a.baseline and not (Path(a.baseline) / "jaxcutin" / "__init__.py").is_file():
+        ap.error(f"--baseline {a.baseline!r}: no jaxcutin package in that folder")
+    if a.montecarlo < 0:
+        ap.error("--montecarlo must be >= 0")
+    if a.commands:
+        mach = machine()
+        print(f"{mach['date']}: {mach['cpu']}, {mach['cores']} cores, load {mach['load']:.2f}",
+              flush=True)
+        cmds = whole_commands(a)
+        print(f"\nMeasured {mach['date']} with `python sweeps/bench.py --commands"
+              f"{' --baseline ' + a.baseline if a.baseline else ''}"
+              f"{' --montecarlo ' + str(a.montecarlo) if a.montecarlo else ''}"
+              f"{' --tests' if a.tests else ''}`: load {mach['load']:.2f} at the start, "
+              f"{os.getloadavg()[0]:.2f} at the end; median of {a.cli_repeats} "
+              "(Monte Carlo and the tests: one run).\n")
+        print(commands_markdown(cmds, a.baseline))
+        return
     models = api.scenario_models(a.scenario, a.models)
     mach = machine()
     print(f"{mach['date']}: {mach['cpu']}, {mach['cores']} cores, load {mach['load']:.2f}, "
@@ -359,7 +466,7 @@ def main() -> None:
     print("\n" + text)
     if a.update_readme:
         update_readme(text)
-        print("README.md updated")
+        print("docs/performance.md updated")
     if a.agreement and a.scenario == "cut_in":
         print("\nfloat32 against float64, both grids:")
         print(agreement(models).to_string(index=False))

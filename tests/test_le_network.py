@@ -58,6 +58,24 @@ def test_cpts_are_distributions_and_moves_are_by_hand():
     assert c.dy0_mess[grid.dy0.index(0.5), grid.dy0_mess.index(0.5)] > 0.95
 
 
+@pytest.mark.parametrize("grid, params", [
+    (le.LEGrid(), le.LEParams()),
+    (le.LEGrid(), le.LEParams(s_v=0.1, m_v=7.0, dy0_sigma_m=0.013, v_sigma_mps=0.37,
+                              v_process_sigma_mps=0.0041)),
+    (SMALL, PARAMS),
+])
+def test_host_tables_equal_the_eager_ones_bit_for_bit(grid, params):
+    """The DBN's tables (host_cpts: numpy and one compiled program) are the eager JAX
+    tables (cpts), every bit: its outputs rest on them."""
+    with jax.ensure_compile_time_eval():
+        eager = jax.tree.map(np.asarray, le.cpts(params, grid))
+    host = le.host_cpts(params, grid)
+    for name in ("le", "dy0_mess", "v_mess", "dy0_move", "v_walk"):
+        a, b = getattr(host, name), getattr(eager, name)
+        assert a.shape == b.shape and a.dtype == b.dtype == np.float64, name
+        assert np.array_equal(a.view(np.int64), b.view(np.int64)), name
+
+
 def test_le_cpd_is_the_paper_sigmoid():
     grid = le.LEGrid()
     c = le.cpts(le.LEParams(), grid)
@@ -191,3 +209,56 @@ def test_sliding_filter_equals_dense_filter_on_the_last_k_slices(k):
         last_v = np.concatenate([pad, e_v[:t + 1]])[-k:]
         got = le.sliding_filter(s, c, last_d, last_v, t + 1)
         assert float(got) == pytest.approx(float(want), abs=1e-12)
+
+
+@pytest.mark.slow  # about 30 s: four programs of 80 slices compiled
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_batched_filter_is_the_window_filter_bit_for_bit(dtype):
+    """The cases-on-the-minor-axis form (lateral_evidence.batched) gives the window
+    filter's P(LE) and restarts to the last bit: arbitrary jumps, random walks of the
+    readings and cut-in-like tracks, through its vmap rule. 128 cases: the vmapped window
+    filter's own last bits differ between batches below 128 cases and from 128 on (XLA
+    picks other loops); the batched form's do not depend on the batch."""
+    from jaxcutin.lateral_evidence import batched
+
+    grid = le.LEGrid()
+    p = le.LEParams()
+    c = jax.tree.map(np.asarray, le.cpts(p, grid))
+    s = le.support(c)
+    t = batched.fast_tables(c, s, grid)
+    assert t is not None
+    assert batched.fast_tables(jax.tree.map(np.asarray, le.cpts(PARAMS, SMALL)),
+                               le.support(small_cpts()), SMALL) is None
+    cd = jax.tree.map(lambda a: jax.numpy.asarray(a.astype(dtype) if a.dtype.kind == "f" else a),
+                      c)
+    factors = tuple(f.astype(dtype) for f in le.sigmoid_factors(p, grid))
+
+    def reference(e_d, e_v, p2, p1):
+        def body(w, xs):
+            w, p_le = le.window_update(s, cd, w, *xs, (p2, p1))
+            return w, (p_le, w.restarted)
+        started = np.arange(e_d.shape[0]) > 0
+        return jax.lax.scan(body, le.window_start(s, dtype), (started, e_d, e_v))[1]
+
+    rng = np.random.default_rng(5)
+    n, k = 128, 80
+    walk_d = np.cumsum(rng.integers(-3, 4, (n, k)), 1) + rng.integers(0, 30, (n, 1))
+    walk_v = np.cumsum(rng.integers(-1, 2, (n, k)), 1) + rng.integers(0, 23, (n, 1))
+    speed, y0 = rng.uniform(0, 2.5, (n, 1)), rng.uniform(0.3, 2.6, (n, 1))
+    y = y0 - speed * np.arange(k) * 0.1
+    inside = y > -2.8
+    evidence = [
+        (rng.integers(0, 30, (n, k)), rng.integers(0, 23, (n, k))),
+        (np.clip(walk_d, 0, 29), np.clip(walk_v, 0, 22)),
+        (le.evidence_index(np.where(inside, y, -2.8), grid.dy0_mess),
+         le.evidence_index(np.where(inside, -speed, 0.0), grid.v_mess)),
+    ]
+    p2, p1 = (np.broadcast_to(f, (n,) + f.shape) for f in factors)
+    fast = jax.jit(jax.vmap(batched.case_filter(t, dtype, reference)))
+    ref = jax.jit(jax.vmap(reference))
+    bits = np.int64 if dtype == np.float64 else np.int32
+    for e_d, e_v in evidence:
+        args = (np.asarray(e_d, np.int32), np.asarray(e_v, np.int32), p2, p1)
+        (want_p, want_r), (got_p, got_r) = ref(*args), fast(*args)
+        assert np.array_equal(np.asarray(got_p).view(bits), np.asarray(want_p).view(bits))
+        assert np.array_equal(np.asarray(got_r), np.asarray(want_r))

@@ -159,6 +159,55 @@ def cpts(p: LEParams, grid: LEGrid) -> LECpts:
     )
 
 
+def _cpt_bounds(centres, states, sigma: float, truncate: float):
+    """Host half of :func:`gaussian_cpt`: ``(z of the bins' upper edges, of their lower
+    edges, the bins inside the truncation)``, each ``(n_centres, n_states)``. numpy does
+    the arithmetic as JAX's eager operations do it, bit for bit: a division by the scalar
+    ``sigma`` is a product with its reciprocal (XLA's rewrite of ``a / broadcast(b)``)."""
+    centres = np.asarray(centres, np.float64)[:, None]
+    states = np.asarray(states, np.float64)
+    mid = (states[1:] + states[:-1]) / 2
+    lo = np.maximum(np.concatenate([[-np.inf], mid])[None, :], centres - truncate * sigma)
+    hi = np.minimum(np.concatenate([mid, [np.inf]])[None, :], centres + truncate * sigma)
+    lo, hi = np.broadcast_arrays(lo, hi)
+    centres = np.broadcast_to(centres, lo.shape)
+    inv = 1.0 / sigma
+    return (hi - centres) * inv, (lo - centres) * inv, hi > lo
+
+
+@jax.jit
+def _host_transcendentals(z_hi, z_lo, x_v, x_dy0):
+    """The only XLA half of :func:`host_cpts`: the normal CDF's bin masses and the
+    sigmoids' exponentials, in one program (XLA's, so bit for bit the eager values)."""
+    return ndtr(z_hi) - ndtr(z_lo), jnp.exp(x_v), jnp.exp(x_dy0)
+
+
+def host_cpts(p: LEParams, grid: LEGrid) -> LECpts:
+    """:func:`cpts` as numpy arrays, bit for bit (tested), computed with one compiled
+    program: run eagerly, :func:`cpts` compiles one small program per operation (about
+    90; 3.4 s at the start of every process that runs the DBN). Row sums are taken left
+    to right and normalised by the reciprocal, as XLA's eager reduce and divide do."""
+    specs = ((grid.dy0, grid.dy0_mess, p.dy0_sigma_m), (grid.v, grid.v_mess, p.v_sigma_mps),
+             (grid.v, grid.v, p.v_process_sigma_mps))
+    parts = [_cpt_bounds(c, s, float(sigma), grid.truncate) for c, s, sigma in specs]
+    v, dy0 = np.asarray(grid.v, np.float64), np.asarray(grid.dy0, np.float64)
+    mass, e_v, e_dy0 = (np.asarray(x) for x in _host_transcendentals(
+        np.concatenate([z.ravel() for z, _, _ in parts]),
+        np.concatenate([z.ravel() for _, z, _ in parts]), p.m_v * v, p.m_o * dy0))
+    tables, at = [], 0
+    for _, _, inside in parts:
+        m = np.where(inside, mass[at:at + inside.size].reshape(inside.shape), 0.0)
+        at += inside.size
+        total = m[:, :1].copy()
+        for j in range(1, m.shape[1]):
+            total = total + m[:, j:j + 1]
+        tables.append(m * (1.0 / total))
+    p1 = p.s_v / (p.s_v + e_v)
+    p2 = p.s_o / (p.s_o + e_dy0)
+    return LECpts(le=np.minimum(p2[:, None] * p1[None, :], 1.0), dy0_mess=tables[0],
+                  v_mess=tables[1], dy0_move=dy0_shift(grid), v_walk=tables[2])
+
+
 def evidence_index(value, states) -> jax.Array:
     """The measured node's state for a continuous reading: the nearest bin, clipped."""
     lo, step, n = states[0], states[1] - states[0], len(states)

@@ -94,11 +94,13 @@ class DBNParams:
 
 @functools.lru_cache(maxsize=16)
 def tables(dy0_sigma_m: float, v_sigma_mps: float, v_process_sigma_mps: float):
-    """The network's measurement and transition tables (constants) and the window."""
+    """The network's measurement and transition tables (constants) and the window:
+    :func:`~jaxcutin.lateral_evidence.le_network.host_cpts`, one small program, not one
+    per operation."""
     with jax.ensure_compile_time_eval():  # constants, even when first asked for under jit
-        c = jax.tree.map(np.asarray, le.cpts(
+        c = le.host_cpts(
             le.LEParams(dy0_sigma_m=dy0_sigma_m, v_sigma_mps=v_sigma_mps,
-                        v_process_sigma_mps=v_process_sigma_mps), GRID))
+                        v_process_sigma_mps=v_process_sigma_mps), GRID)
         return jax.tree.map(jnp.asarray, c), le.support(c)
 
 

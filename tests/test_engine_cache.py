@@ -1,0 +1,77 @@
+"""Programs traced once: the exported trace in the cache folder gives the very programs a
+trace gives, is rewritten when damaged, and is never used for a plugin's model."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import jaxcutin  # noqa: F401  (float64)
+from jaxcutin import api, engine, models, scenarios
+
+CASES = pd.DataFrame({"ego_kmh": [60.0, 90.0, 120.0], "cut_in_kmh": [20.0, 50.0, 80.0],
+                      "long_dist": [12.0, 30.5, 41.0], "lat_vel": [0.7, 1.3, 2.1]})
+
+
+def _run(model="CC_human_driver"):
+    frame = scenarios.get("cut_in").case_frame(cases=CASES)
+    execute, _ = api.prepare("cut_in", model, frame)
+    return {k: np.asarray(v) for k, v in execute().items()}
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXCUTIN_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("JAXCUTIN_NO_CACHE", raising=False)
+    engine._COMPILED.clear()
+    yield tmp_path / "programs"
+    engine._COMPILED.clear()
+
+
+def _equal(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+@pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
+def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model):
+    monkeypatch.setenv("JAXCUTIN_NO_CACHE", "1")
+    traced = _run(model)  # no cache folder: traced as ever
+    engine._COMPILED.clear()
+    monkeypatch.delenv("JAXCUTIN_NO_CACHE")
+    first = _run(model)  # traced, exported
+    files = list(cache.glob("*.jaxexport"))
+    assert len(files) == 1
+    engine._COMPILED.clear()
+
+    def no_trace(*a):
+        raise AssertionError("traced again although its export is cached")
+
+    monkeypatch.setattr(engine, "_export", no_trace)
+    again = _run(model)  # read back, not traced
+    _equal(traced, first)
+    _equal(traced, again)
+
+
+def test_a_damaged_export_is_traced_anew_and_rewritten(cache):
+    good = _run()
+    (path,) = cache.glob("*.jaxexport")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    engine._COMPILED.clear()
+    _equal(good, _run())
+    assert len(path.read_bytes()) > len(data) // 2
+    assert engine._load_exported(path) is not None
+
+
+def test_variants_and_plugins(cache):
+    base = models.get("CC_human_driver")
+    assert engine._built_in(scenarios.get("cut_in"), base)
+    variant = dataclasses.replace(base, stops_early=False)
+    assert engine._describe_model(variant) != engine._describe_model(base)
+    plugin = dataclasses.replace(base, react=lambda p, s, o, chk: (o.ego_v_mps, s))
+    assert not engine._built_in(scenarios.get("cut_in"), plugin)
