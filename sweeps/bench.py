@@ -239,6 +239,7 @@ def bench_command(args: list[str], repeats: int, trees=(None,), warm_only: bool 
                     t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env,
                                          tree, prefix)
                     res[tree][tag].append(t)
+                    print(f"  {args[0]} {tree or 'this checkout'} {tag}: {t:.1f} s", flush=True)
                     res[tree]["rss"] = max(res[tree]["rss"], mb)
     out = {}
     for tree, r in res.items():
@@ -368,8 +369,9 @@ def whole_commands(a) -> dict:
     sweep = ["sweep", "--range", "all", "--models", "all", "--out", "{out}"]
     cmds["jaxcutin sweep --range all --models all --out DIR"] = bench_command(
         sweep, a.cli_repeats, trees)
-    cmds["jaxcutin reproduce --out DIR"] = bench_command(["reproduce", "--out", "{out}"],
-                                                         a.cli_repeats, trees)
+    if not a.no_reproduce:
+        cmds["jaxcutin reproduce --out DIR"] = bench_command(["reproduce", "--out", "{out}"],
+                                                             a.cli_repeats, trees)
     if a.montecarlo:
         mc = ["montecarlo", "--cases", str(a.montecarlo), "--models", "all", "--out", "{out}"]
         cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all"] = bench_command(
@@ -416,6 +418,8 @@ def main() -> None:
                          "`git worktree add --detach ../base main`")
     ap.add_argument("--montecarlo", type=int, default=0, metavar="N",
                     help="with --commands: `montecarlo --cases N --models all`, warm cache")
+    ap.add_argument("--no-reproduce", action="store_true",
+                    help="with --commands: leave out reproduce (about 2 minutes a checkout)")
     ap.add_argument("--tests", action="store_true",
                     help="with --commands: the fast tier, empty cache then warm")
     a = ap.parse_args()
