@@ -159,6 +159,21 @@ def _start(parent, name, cond_name, value=0.0):
         rule="greaterOrEqual")
 
 
+def _cut_in_lane_change(sb):
+    """The story's act, its one event and the cut-in vehicle's LaneChangeAction (both
+    templates share them; the dynamics and the start condition are each template's)."""
+    story = _el(sb, "Story", name="CutInStory")
+    act = _el(story, "Act", name="CutInAct")
+    mg = _el(act, "ManeuverGroup", maximumExecutionCount=1, name="CutInManeuverGroup")
+    _el(_el(mg, "Actors", selectTriggeringEntities="false"), "EntityRef",
+        entityRef="CutInVehicle")
+    ev = _el(_el(mg, "Maneuver", name="CutInManeuver"), "Event", name="CutInEvent",
+             priority="override")
+    lc = _el(_el(_el(_el(ev, "Action", name="CutInAction"), "PrivateAction"), "LateralAction"),
+             "LaneChangeAction")
+    return act, ev, lc
+
+
 def _activate_story(sb):
     story = _el(sb, "Story", name="ActivateALKSControllerStory")
     act = _el(story, "Act", name="ActivateALKSControllerAct")
@@ -212,15 +227,7 @@ def alks_case(values: dict, model: str) -> ET.Element:
                              value=f"${{${A.REL} / 3.6}}", speedTargetValueType="delta",
                              continuous="false"))
     _activate_story(sb)
-    story = _el(sb, "Story", name="CutInStory")
-    act = _el(story, "Act", name="CutInAct")
-    mg = _el(act, "ManeuverGroup", maximumExecutionCount=1, name="CutInManeuverGroup")
-    _el(_el(mg, "Actors", selectTriggeringEntities="false"), "EntityRef",
-        entityRef="CutInVehicle")
-    ev = _el(_el(mg, "Maneuver", name="CutInManeuver"), "Event", name="CutInEvent",
-             priority="override")
-    lc = _el(_el(_el(_el(ev, "Action", name="CutInAction"), "PrivateAction"), "LateralAction"),
-             "LaneChangeAction")
+    act, ev, lc = _cut_in_lane_change(sb)
     _el(lc, "LaneChangeActionDynamics", dynamicsShape="sinusoidal", value=f"${A.VY}",
         dynamicsDimension="rate")
     _el(_el(lc, "LaneChangeTarget"), "RelativeTargetLane", entityRef="Ego", value=0)
@@ -273,15 +280,7 @@ def jrc_case(values: dict, model: str) -> ET.Element:
         ds=f"${{$long_dist + {C.LENGTH_M!r}}}", offset=0.0)
     _speed(cp, lambda t: _el(t, "AbsoluteTargetSpeed", value="${$cut_in_kmh / 3.6}"))
     _activate_story(sb)
-    story = _el(sb, "Story", name="CutInStory")
-    act = _el(story, "Act", name="CutInAct")
-    mg = _el(act, "ManeuverGroup", maximumExecutionCount=1, name="CutInManeuverGroup")
-    _el(_el(mg, "Actors", selectTriggeringEntities="false"), "EntityRef",
-        entityRef="CutInVehicle")
-    ev = _el(_el(mg, "Maneuver", name="CutInManeuver"), "Event", name="CutInEvent",
-             priority="override")
-    lc = _el(_el(_el(_el(ev, "Action", name="CutInAction"), "PrivateAction"), "LateralAction"),
-             "LaneChangeAction")
+    act, ev, lc = _cut_in_lane_change(sb)
     _el(lc, "LaneChangeActionDynamics", dynamicsShape="linear", value="$lat_vel",
         dynamicsDimension="rate")
     _el(_el(lc, "LaneChangeTarget"), "RelativeTargetLane", entityRef="Ego", value=0)
