@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import hashlib
 from collections import OrderedDict
+from collections.abc import Mapping
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -730,7 +731,7 @@ def _describe_model(model: SafetyModel) -> tuple:
     out = []
     for f in dataclasses.fields(model):
         v = getattr(model, f.name)
-        if isinstance(v, dict):
+        if isinstance(v, Mapping):  # checks: a mappingproxy
             v = tuple(sorted((k, _function_name(fn)) for k, fn in v.items()))
         elif callable(v):
             v = _function_name(v)

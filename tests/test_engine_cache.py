@@ -68,6 +68,13 @@ def test_a_damaged_export_is_traced_anew_and_rewritten(cache):
     assert engine._load_exported(path) is not None
 
 
+@pytest.mark.parametrize("name", ["FSM", "RSS", "CC_human_driver", "Reg157", "DBN"])
+def test_the_key_is_the_same_in_every_process(name):
+    """No object addresses (``0x...``) in a program's key: another process must find it."""
+    desc = repr(engine._describe_model(models.get(name)))
+    assert " at 0x" not in desc and "object at" not in desc, desc
+
+
 def test_variants_and_plugins(cache):
     base = models.get("CC_human_driver")
     assert engine._built_in(scenarios.get("cut_in"), base)
