@@ -749,10 +749,9 @@ def _code_hash() -> str:
 def _export_path(static, leaves, in_tree):
     """Where the exported program of these inputs lives (None: not cached)."""
     import os
+    from pathlib import Path
 
-    from ._config import cache_dir
-
-    folder = cache_dir()
+    folder = jax.config.jax_compilation_cache_dir  # None where the cache is off
     scn, model, scn_static, trace = static
     if (folder is None or jax.local_device_count() > 1 or type(ops.current()) is not ops.Exact
             or not _built_in(scn, model)):
@@ -763,7 +762,8 @@ def _export_path(static, leaves, in_tree):
                  os.environ.get("XLA_FLAGS", ""), jax.config.jax_enable_x64, scn.name,
                  type(scn).__qualname__, _describe_model(model), scn_static, trace, str(in_tree),
                  [(np.shape(x), x.dtype.name) for x in leaves]))
-    return folder / "programs" / f"{hashlib.sha256(desc.encode()).hexdigest()[:32]}.jaxexport"
+    name = f"{hashlib.sha256(desc.encode()).hexdigest()[:32]}.jaxexport"
+    return Path(folder) / "programs" / name
 
 
 def _load_exported(path):

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 import jaxcutin  # noqa: F401  (float64)
-from jaxcutin import api, engine, models, scenarios
+from jaxcutin import _config, api, engine, models, scenarios
 
 CASES = pd.DataFrame({"ego_kmh": [60.0, 90.0, 120.0], "cut_in_kmh": [20.0, 50.0, 80.0],
                       "long_dist": [12.0, 30.5, 41.0], "lat_vel": [0.7, 1.3, 2.1]})
@@ -24,11 +24,16 @@ def _run(model="CC_human_driver"):
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
     monkeypatch.setenv("JAXCUTIN_CACHE_DIR", str(tmp_path))
     monkeypatch.delenv("JAXCUTIN_NO_CACHE", raising=False)
+    _config.configure_cache()
     engine._COMPILED.clear()
     yield tmp_path / "programs"
     engine._COMPILED.clear()
+    jax.config.update("jax_compilation_cache_dir", before)
 
 
 def _equal(a, b):
@@ -39,10 +44,11 @@ def _equal(a, b):
 
 @pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
 def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model):
-    monkeypatch.setenv("JAXCUTIN_NO_CACHE", "1")
-    traced = _run(model)  # no cache folder: traced as ever
+    _config.configure_cache(enabled=False)
+    traced = _run(model)  # the cache off (--no-cache): traced as ever, nothing written
+    assert not cache.exists()
     engine._COMPILED.clear()
-    monkeypatch.delenv("JAXCUTIN_NO_CACHE")
+    _config.configure_cache()
     first = _run(model)  # traced, exported
     files = list(cache.glob("*.jaxexport"))
     assert len(files) == 1
