@@ -32,6 +32,7 @@ os.environ.setdefault("JAXCUTIN_NO_CACHE", "1")  # in-process compile times: no 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from bench import _median_time  # noqa: E402  (sweeps/, beside this script)
 
 import jaxcutin  # noqa: E402
 from jaxcutin import api, engine, montecarlo  # noqa: E402
@@ -45,13 +46,8 @@ def load() -> str:
 
 
 def median_s(fn, runs: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    """The median of ``runs`` timed calls after a warm-up (bench.py's)."""
+    return _median_time(fn, runs)[0]
 
 
 def timed(fn, *args, runs: int):
