@@ -18,7 +18,7 @@ import jax
 import numpy as np
 import pandas as pd
 
-from . import engine, scenarios, stats
+from . import checks, engine, scenarios, stats
 from . import models as model_registry
 from . import perception as percep
 from .models import params as model_params
@@ -28,32 +28,45 @@ DTYPES = {"float64": np.float64, "float32": np.float32}
 PROTOCOLS = ("jrc", "full")
 
 
-def check_scenario(scenario: str) -> scenarios.Scenario:
-    return scenarios.get(scenario)
+def check_scenario(scenario) -> scenarios.Scenario:
+    """The scenario of a name (a :class:`~jaxcutin.scenarios.Scenario` is returned as it is)."""
+    return scenario if isinstance(scenario, scenarios.Scenario) else scenarios.get(scenario)
 
 
-def check_protocol(protocol: str, scenario: str = "cut_in") -> str:
+def _model(model) -> model_registry.SafetyModel:
+    """The model of a name (a :class:`~jaxcutin.models.SafetyModel` is returned as it is)."""
+    return model if isinstance(model, model_registry.SafetyModel) else model_registry.get(model)
+
+
+def check_protocol(protocol: str, scenario="cut_in") -> str:
+    """``scenario``: a name or the :class:`~jaxcutin.scenarios.Scenario` itself."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}; got {protocol!r}")
-    scn = scenarios.get(scenario)
+    scn = check_scenario(scenario)
     if protocol not in scn.protocols:
-        raise ValueError(f"protocol {protocol!r} is not for {scenario}; {scenario} cases end "
+        raise ValueError(f"protocol {protocol!r} is not for {scn.name}; {scn.name} cases end "
                          "as JRC-FSM ends them (at standstill or a crash)")
     return protocol
 
 
-def scenario_models(scenario: str, models) -> list[str]:
-    """Model names for a scenario; ``None`` or ``'all'`` gives every model it supports."""
-    scn = scenarios.get(scenario)
+def scenario_models(scenario, models) -> list[str]:
+    """Model names for a scenario (a name or the scenario itself); ``None`` or ``'all'``
+    gives every model it supports."""
+    return list(resolve_models(scenario, models))
+
+
+def resolve_models(scenario, models) -> dict[str, model_registry.SafetyModel]:
+    """:func:`scenario_models` as ``{name: model}``, each looked up once."""
+    scn = check_scenario(scenario)
     if models is None or models == "all" or models == ["all"]:
-        return [n for n in model_registry.names()
-                if scn.supports(model_registry.get(n)) is None]
-    names = model_registry.resolve(models)
-    for n in names:
-        reason = scn.supports(model_registry.get(n))
+        every = {n: model_registry.get(n) for n in model_registry.names()}
+        return {n: m for n, m in every.items() if scn.supports(m) is None}
+    chosen = {n: model_registry.get(n) for n in model_registry.resolve(models)}
+    for m in chosen.values():
+        reason = scn.supports(m)
         if reason:
             raise ValueError(reason)
-    return names
+    return chosen
 
 
 def check_dtype(dtype) -> type:
@@ -63,11 +76,13 @@ def check_dtype(dtype) -> type:
     return DTYPES[key]
 
 
-def check_params(names: list[str], params: Mapping | None) -> dict:
-    """Every model's parameters (its defaults where not given), type- and range-checked."""
+def check_params(names, params: Mapping | None) -> dict:
+    """Every model's parameters (its defaults where not given), type- and range-checked.
+    ``names``: model names, or ``{name: model}`` (:func:`resolve_models`)."""
     params = dict(params or {})
+    known = names if isinstance(names, Mapping) else {}
     for name, p in params.items():
-        model = model_registry.get(name)
+        model = known[name] if name in known else model_registry.get(name)
         if not isinstance(p, model.params_cls):
             raise TypeError(
                 f"params[{name!r}] must be a {model.params_cls.__name__}, got {type(p).__name__}"
@@ -75,7 +90,8 @@ def check_params(names: list[str], params: Mapping | None) -> dict:
         model_params.validate(p, where=f"{name} parameter ")
         if model.validate is not None:
             model.validate(p)
-    return {n: params.get(n, model_registry.get(n).params_cls()) for n in names}
+    return {n: params.get(n, (known[n] if n in known else model_registry.get(n)).params_cls())
+            for n in names}
 
 
 def case_frame(speed_range: str = "all", cases: pd.DataFrame | None = None,
@@ -90,7 +106,7 @@ def _with_protocol(cases, protocol: str):
     return dataclasses.replace(cases, stop_ok=np.full(engine.n_cases(cases), protocol == "jrc"))
 
 
-def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="float64",
+def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
             protocol: str = "jrc", trace: bool = False, min_cases: int = 0,
             perception: percep.Perception | None = None, seed: int = 0, draw: int = 0,
             share: bool = True):
@@ -99,9 +115,10 @@ def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="
     result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`. ``perception``:
     the model reads the other vehicle through it, in draw ``draw`` of ``seed``
     (:mod:`jaxcutin.perception`; None or all zero: the exact state). ``share=False``: a
-    pre-pass runs per case (cases that share no lateral track; the same numbers)."""
-    scn = scenarios.get(scenario)
-    m = model_registry.get(model)
+    pre-pass runs per case (cases that share no lateral track; the same numbers).
+    ``scenario``, ``model``: names, or the objects themselves (looked up once by the caller)."""
+    scn = check_scenario(scenario)
+    m = _model(model)
     params = m.params_cls() if params is None else params
     cases, extra = scn.make_cases(frame, m, params, check_dtype(dtype))
     m = scn.model_for(m)  # the model as the engine runs it in this scenario
@@ -114,7 +131,7 @@ def prepare(scenario: str, model: str, frame: pd.DataFrame, params=None, dtype="
                                        for x in jax.tree.leaves(cases))).hexdigest()
         seen = percep.sample_cached(
             lambda: engine.perceive(scn, cases, perception, seed, draw, values),
-            perception, values, seed, draw, scenario, leaves)
+            perception, values, seed, draw, scn.name, leaves)
     execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace,
                              share=share, min_cases=min_cases, perception=seen)
     return execute, extra
@@ -124,8 +141,8 @@ def check_perception(perception, draws: int = 1, seed: int = 0, flags: dict | No
     """``(Perception or None, draws, seed)`` checked; a mapping of Perception's fields is
     accepted for ``perception``. ``flags`` names the user's flags in errors."""
     flags = flags or {}
-    draws = percep.check_draws(draws, flags.get("draws", "draws"))
-    seed = percep.check_seed(seed, flags.get("seed", "seed"))
+    draws = checks.draws(draws, flags.get("draws", "draws"))
+    seed = checks.seed(seed, flags.get("seed", "seed"))
     if isinstance(perception, Mapping):
         fields = [f.name for f in dataclasses.fields(percep.Perception)]
         unknown = sorted(set(perception) - set(fields))
@@ -183,11 +200,12 @@ def sweep(
     Returns a frame with the scenario's ``result_columns``; ``df.attrs["timing"]`` holds
     each model's compile and run seconds (summed over draws).
     """
-    scn = scenarios.get(scenario)
-    names = scenario_models(scenario, models)
+    scn = check_scenario(scenario)  # the scenario and the models, looked up once
+    chosen = resolve_models(scn, models)
+    names = list(chosen)
     check_dtype(dtype)
-    check_protocol(protocol, scenario)
-    all_params = check_params(names, params)
+    check_protocol(protocol, scn)
+    all_params = check_params(chosen, params)
     perception, draws, seed = check_perception(perception, draws, seed)
     frame = scn.case_frame(speed_range, cases)
 
@@ -195,7 +213,8 @@ def sweep(
     for draw in range(draws):
         for name in names:
             t0 = time.perf_counter()
-            execute, extra = prepare(scenario, name, frame, all_params[name], dtype, protocol,
+            model = chosen[name]
+            execute, extra = prepare(scn, model, frame, all_params[name], dtype, protocol,
                                      perception=perception, seed=seed, draw=draw)
             t1 = time.perf_counter()
             out = execute()
@@ -207,7 +226,6 @@ def sweep(
                 at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
                 progress(f"{name}{at}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases "
                          f"in {t2 - t1:.2f} s")
-            model = model_registry.get(name)
             res = scn.result_frame(model, frame, extra, out, protocol)
             if perception is not None:
                 res = with_perception_columns(res, model, out, perception, seed, draw)
@@ -215,7 +233,7 @@ def sweep(
     release_samples()
     result = pd.concat(parts, ignore_index=True)
     result.attrs["timing"] = timing
-    result.attrs["scenario"] = scenario
+    result.attrs["scenario"] = scn.name
     return result
 
 
@@ -254,16 +272,16 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
     ``perceived_cut_x_m, perceived_cut_y_m, perceived_cut_vx_mps, perceived_cut_vy_mps``
     and ``latency_steps`` beside the true columns.
     """
-    scn = scenarios.get(scenario)
-    scenario_models(scenario, [model])
-    check_protocol(protocol, scenario)
-    params = check_params([model], {model: params} if params is not None else None)[model]
+    scn = check_scenario(scenario)  # the scenario and the model, looked up once
+    chosen = resolve_models(scn, [model])
+    m = chosen[model]
+    check_protocol(protocol, scn)
+    params = check_params(chosen, {model: params} if params is not None else None)[model]
     perception, _, seed = check_perception(perception, 1, seed)
-    if isinstance(draw, bool) or not isinstance(draw, (int, np.integer)) or not 0 <= draw < 100_000:
-        raise ValueError(f"draw must be an integer in [0, 100000); got {draw!r}")
+    draw = checks.draw(draw)
     frame = scn.case_frame(cases=cases)
-    execute, extra = prepare(scenario, model, frame, params, dtype, protocol, trace=True,
-                             perception=perception, seed=seed, draw=int(draw))
+    execute, extra = prepare(scn, m, frame, params, dtype, protocol, trace=True,
+                             perception=perception, seed=seed, draw=draw)
     out, rows = execute()
     rows = {k: np.asarray(v) for k, v in rows.items()}
     n, n_steps = rows["active"].shape
@@ -273,11 +291,10 @@ def traces(model: str, cases: pd.DataFrame, params=None, dtype: str = "float64",
         "time_s": steps / cut_in.FREQ_HZ, **{k: v.reshape(-1) for k, v in rows.items()},
     })
     release_samples()
-    m = model_registry.get(model)
     outcomes = scn.result_frame(m, frame, extra, out, protocol)
     steps = scn.trace_frame(df)
     if perception is not None:
-        outcomes = with_perception_columns(outcomes, m, out, perception, seed, int(draw))
+        outcomes = with_perception_columns(outcomes, m, out, perception, seed, draw)
     return steps, outcomes
 
 
@@ -344,10 +361,9 @@ def summary(results: pd.DataFrame, scenario: str | None = None) -> pd.DataFrame:
         keys = list(out.columns[:list(out.columns).index("cases")])
         case = [c for c in ("speed_range", *scn.case_columns) if c in results.columns]
         cluster = results.groupby(case, sort=False).ngroup()
-        ci = {}
-        for k, g in results.groupby(keys, sort=False):
-            ci[k if isinstance(k, tuple) else (k,)] = stats.wilson_clustered(
-                g["crash"].to_numpy(), cluster.loc[g.index].to_numpy())
+        table = stats.wilson_table(results, keys, cluster)
+        ci = {tuple(r[:-2]): tuple(r[-2:])
+              for r in table[[*keys, "ci_low", "ci_high"]].itertuples(index=False)}
         rows = [ci[tuple(r)] for r in out[keys].itertuples(index=False)]
         out["crash_pct_low"] = [100 * lo for lo, _ in rows]
         out["crash_pct_high"] = [100 * hi for _, hi in rows]

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from . import api, engine, io, ops, rare, scenarios
+from . import api, checks, engine, io, ops, rare, scenarios
 from . import distributions as dists
 from . import models as model_registry
 from .scenarios import cut_in as sc
@@ -316,8 +316,8 @@ def _grad_logf(dist, space: rare.Space, z: np.ndarray, h: float = 1e-5) -> np.nd
 def check_args(method: str, budget, seed) -> None:
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
-    rare._check_int("budget", budget, 1, 10**12)
-    rare._check_int("seed", seed, 0, 2**63 - 1)
+    checks.integer(budget, "budget", 1, 10**12)
+    checks.seed(seed)
 
 
 def falsify(distribution, out=None, models=None, method: str = "gradient",

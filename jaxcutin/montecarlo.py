@@ -25,7 +25,6 @@ probability (binomial: the cases are independent draws).
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
@@ -33,9 +32,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import api, io, scenarios
+from . import api, checks, io, scenarios, stats
 from . import models as model_registry
 from .models import params as model_params
+from .progress import progress_bar
 from .scenarios import cut_in
 from .stats import Z95, wilson  # noqa: F401 (Z95: part of this module's API)
 
@@ -81,10 +81,8 @@ def check_args(cases: int, chunk: int, distribution: str, ranges: Mapping,
                scenario: str = "cut_in") -> None:
     """Raise ``ValueError`` naming the argument and its allowed values."""
     scn = scenarios.get(scenario)
-    if not isinstance(cases, (int, np.integer)) or cases < 1:
-        raise ValueError(f"cases must be a whole number >= 1; got {cases!r}")
-    if not isinstance(chunk, (int, np.integer)) or not 1 <= chunk <= MAX_CHUNK:
-        raise ValueError(f"chunk must be a whole number in [1, {MAX_CHUNK:,}]; got {chunk!r}")
+    checks.integer(cases, "cases", 1)
+    checks.integer(chunk, "chunk", 1, MAX_CHUNK)
     if distribution not in DISTRIBUTIONS and not _is_file(distribution):
         raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)} or a "
                          f"distribution file (.json); got {distribution!r}")
@@ -156,6 +154,7 @@ class Run:
         given = {k: tuple(map(float, v)) for k, v in (ranges or {}).items()}
         self.ranges = {**default_ranges(scenario), **given}
         check_args(cases, chunk, distribution, self.ranges, scenario)
+        checks.seed(seed)
         self.models = api.scenario_models(scenario, models)
         api.check_protocol(protocol, scenario)
         dtype = np.dtype(api.check_dtype(dtype)).name  # a name in the manifest (np.float32 too)
@@ -223,12 +222,11 @@ def iter_chunks(cases: int, **settings) -> Iterator[pd.DataFrame]:
 
 
 def estimate(counts: Mapping[str, tuple[int, int]]) -> pd.DataFrame:
-    rows = []
-    for model, (n, k) in counts.items():
-        lo, hi = wilson(k, n)
-        rows.append({"model": model, "cases": n, "crashes": k, "crash_prob": k / n,
-                     "ci_low": lo, "ci_high": hi})
-    return pd.DataFrame(rows)
+    """Per model: cases, crashes, crash_prob and its Wilson 95 % interval, from
+    ``{model: (cases, crashes)}``."""
+    return stats.wilson_table(pd.DataFrame(
+        [{"model": m, "cases": n, "crashes": k} for m, (n, k) in counts.items()],
+        columns=["model", "cases", "crashes"]))
 
 
 def _part(out: Path, i: int) -> Path:
@@ -320,13 +318,8 @@ def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):
         say(f"resuming: {len(done)} of {len(mine)} chunks already written, skipped (their "
             "rows and SHA-256 match their records)")
     todo = [i for i in mine if i not in records]
-    bar = sys.stderr.isatty() if bar is None else bar
-    tq = None
-    if bar and todo:
-        from tqdm import tqdm
-
-        tq = tqdm(total=sum(min(run.chunk, run.cases - i * run.chunk) for i in todo),
-                  unit="cases", unit_scale=True, desc="montecarlo", file=sys.stderr)
+    tq = progress_bar(sum(min(run.chunk, run.cases - i * run.chunk) for i in todo), "cases",
+                      "montecarlo", bar, unit_scale=True) if todo else None
     t0, n_run = time.perf_counter(), 0
     for i in todo:
         res = run.run_chunk(i)

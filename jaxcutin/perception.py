@@ -48,6 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend.random import threefry2x32_p
 
+from . import checks
+
 LATENCY_MODES = ("constant", "fixed_poisson", "poisson")
 CHANNELS = ("cut_x_m", "cut_y_m", "cut_vx_mps", "cut_vy_mps")  # the Obs fields perturbed
 PERCEIVED = tuple(f"perceived_{c}" for c in CHANNELS)
@@ -167,19 +169,13 @@ def check(p: Perception, flags: dict | None = None) -> Perception:
 
 
 def check_seed(seed, flag: str = "seed") -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise ValueError(f"{flag} must be an integer in [0, 2**63); got {seed!r}")
-    if not 0 <= int(seed) < 2**63:
-        raise ValueError(f"{flag} must be an integer in [0, 2**63); got {seed!r}")
-    return int(seed)
+    """:func:`jaxcutin.checks.seed` (kept for callers of this name)."""
+    return checks.seed(seed, flag)
 
 
 def check_draws(draws, flag: str = "draws") -> int:
-    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
-        raise ValueError(f"{flag} must be an integer >= 1; got {draws!r}")
-    if draws > 100_000:
-        raise ValueError(f"{flag} must be at most 100000; got {draws!r}")
-    return int(draws)
+    """:func:`jaxcutin.checks.draws` (kept for callers of this name)."""
+    return checks.draws(draws, flag)
 
 
 # ---- draws ----------------------------------------------------------------------------

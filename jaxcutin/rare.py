@@ -71,7 +71,7 @@ import numpy as np
 import pandas as pd
 from scipy.special import logsumexp
 
-from . import api, io
+from . import api, checks, io
 from . import distributions as dists
 from .models import params as model_params
 from .stats import Z95, wilson
@@ -361,13 +361,13 @@ class Run:
                  min_batches: int = 4):
         if method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
-        _check_int("budget", budget, 1, 10**12)
-        _check_int("seed", seed, 0, 2**63 - 1)
-        _check_int("level_size", level_size, 64, 1_000_000)
-        _check_int("components", components, 1, 16)
-        _check_int("max_levels", max_levels, 1, 200)
-        _check_int("min_hits", min_hits, 1, 10**6)
-        _check_int("min_batches", min_batches, 1, 10**6)
+        checks.integer(budget, "budget", 1, 10**12)
+        checks.seed(seed)
+        checks.integer(level_size, "level_size", 64, 1_000_000)
+        checks.integer(components, "components", 1, 16)
+        checks.integer(max_levels, "max_levels", 1, 200)
+        checks.integer(min_hits, "min_hits", 1, 10**6)
+        checks.integer(min_batches, "min_batches", 1, 10**6)
         _check_open("target_rel_err", target_rel_err, 0.0, 1.0)
         _check_open("rho", rho, 0.0, 0.5)
         _check_open("defensive", defensive, 0.0, 1.0)
@@ -405,11 +405,6 @@ class Run:
         return {"version": io.code_version(), "distribution": self.dist.to_dict(),
                 "params": {n: model_params.to_dict(p) for n, p in self.params.items()},
                 **{k: getattr(self, k) for k in keys}}
-
-
-def _check_int(name, v, lo, hi):
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-        raise ValueError(f"{name} must be a whole number in [{lo:,}, {hi:,}]; got {v!r}")
 
 
 def _check_open(name, v, lo, hi):

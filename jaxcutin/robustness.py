@@ -24,7 +24,6 @@ beside it the half-width two independent samples of the same rates would give.
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -32,10 +31,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import api, io, stats
+from . import api, checks, io, stats
 from . import models as model_registry
 from . import perception as percep
 from .perception import LATENCY_MODES, MAX_LATENCY_S, MAX_SIGMA, Perception
+from .progress import progress_bar
 
 KINDS = {"pos": ("pos_sigma_m", "position noise sigma, m", MAX_SIGMA),
          "speed": ("speed_sigma_mps", "speed noise sigma, m/s", MAX_SIGMA),
@@ -71,8 +71,7 @@ def check_args(kind: str, levels: Sequence[float], draws: int, latency_mode: str
                          f"{bad[0]!r}")
     if len(set(values)) != len(values):
         raise ValueError(f"{name('levels')} repeats a level: {values}")
-    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
-        raise ValueError(f"{name('draws')} must be an integer >= 1; got {draws!r}")
+    checks.draws(draws, name("draws"))
     if latency_mode not in LATENCY_MODES:
         raise ValueError(f"{name('latency_mode')} must be one of {', '.join(LATENCY_MODES)}; "
                          f"got {latency_mode!r}")
@@ -117,7 +116,7 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     if REFERENCE not in names:  # the reference of the paired differences runs too
         names = [*names, REFERENCE]
     all_params = api.check_params(names, params)
-    percep.check_seed(seed)
+    checks.seed(seed)
     say = progress or (lambda s: None)
     for note in latency_notes(kind, levels, latency_mode):
         if progress is None and note.startswith("warning"):
@@ -125,13 +124,7 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
 
             warnings.warn(note, stacklevel=2)
         say(note)
-    bar = sys.stderr.isatty() if bar is None else bar
-    tq = None
-    runs = len(protocols) * len(levels)
-    if bar:
-        from tqdm import tqdm
-
-        tq = tqdm(total=runs, unit="level", desc=f"robustness {kind}", file=sys.stderr)
+    tq = progress_bar(len(protocols) * len(levels), "level", f"robustness {kind}", bar)
     curve, versus = [], []
     t0 = time.perf_counter()
     for proto in protocols:
@@ -160,10 +153,9 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
 
 def _curve(res, calm, proto, kind, level, draws) -> pd.DataFrame:
     rows = []
-    for model, g in res.groupby("model", sort=False):
-        n, crashes = len(g), int(g["crash"].sum())
-        lo, hi = stats.wilson_clustered(g["crash"].to_numpy(),
-                                        g.groupby(KEYS, sort=False).ngroup().to_numpy())
+    table = stats.wilson_table(res, "model", cluster=KEYS)  # the draws of a case: a cluster
+    for (model, g), t in zip(res.groupby("model", sort=False), table.itertuples(), strict=True):
+        n, crashes, lo, hi = t.cases, t.crashes, t.ci_low, t.ci_high
         was_calm = calm.loc[model].reindex(pd.MultiIndex.from_frame(g[KEYS])).to_numpy()
         braked = g["first_unsafe_s"].notna().to_numpy()
         unneeded = 100 * braked[was_calm].mean() if was_calm.any() else np.nan

@@ -160,3 +160,36 @@ def paired_difference(a, b, cluster=None, z: float = Z95) -> tuple[float, float,
         return (m, m - f * (1 + m), m + f * (1 - m), alone)
     half = q * clustered_se(d, labels)
     return (m, max(-1.0, m - half), min(1.0, m + half), alone)
+
+
+def wilson_table(results, by="model", cluster=None, z: float = Z95):
+    """One row per group of ``results`` by its ``by`` columns (in order of first appearance):
+    the ``by`` columns, ``cases``, ``crashes``, ``crash_prob`` and its 95 % Wilson interval
+    ``ci_low``, ``ci_high``.
+
+    ``results``: a 0/1 ``crash`` per row, or groups counted already (a ``cases`` and a
+    ``crashes`` column, one row a group: Monte Carlo's chunks). ``cluster``: None (independent
+    rows: :func:`wilson`); the columns naming a case, whose rows in a group (its draws) are one
+    cluster (:func:`wilson_clustered`); or a cluster label per row (a Series on ``results``'
+    index)."""
+    import pandas as pd
+
+    by = [by] if isinstance(by, str) else list(by)
+    counted = "crash" not in results.columns
+    rows = []
+    for key, g in results.groupby(by, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        if counted:
+            n, k = int(g["cases"].sum()), int(g["crashes"].sum())
+        else:
+            n, k = len(g), int(g["crash"].sum())
+        if counted or cluster is None:
+            lo, hi = wilson(k, n, z)
+        else:
+            labels = (cluster.loc[g.index] if isinstance(cluster, pd.Series)
+                      else g.groupby(list(cluster), sort=False).ngroup())
+            lo, hi = wilson_clustered(g["crash"].to_numpy(), labels.to_numpy(), z)
+        rows.append({**dict(zip(by, key, strict=True)), "cases": n, "crashes": k,
+                     "crash_prob": k / n, "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(rows, columns=[*by, "cases", "crashes", "crash_prob", "ci_low",
+                                       "ci_high"])

@@ -282,3 +282,14 @@ def test_top_level_help_lists_every_command(capsys):
     text = capsys.readouterr().out
     for cmd in ("sweep", "reproduce", "montecarlo", "rare", "falsify", "robustness"):
         assert cmd in text
+
+
+def test_the_command_line_imports_its_commands_libraries_lazily():
+    """``import jaxcutin.cli`` (every ``jaxcutin`` start, ``--help`` too) loads the command
+    modules, not the libraries they run (montecarlo, rare, falsify, robustness, ...)."""
+    code = ("import sys, jaxcutin.cli; print(' '.join(m for m in ('montecarlo', 'rare', "
+            "'falsify', 'robustness', 'reproduce', 'openscenario', 'export', 'scipy', 'tqdm', "
+            "'matplotlib') if f'jaxcutin.{m}' in sys.modules or m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [], r.stdout

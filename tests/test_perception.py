@@ -242,7 +242,7 @@ def test_cut_out_latency_delays_the_vehicle_watched_now():
     (dict(perception=Perception(pos_sigma_m=-0.1)), "pos_sigma_m must be in [0, 100]"),
     (dict(perception=Perception(latency_s=-1)), "latency_s must be in [0, 10]"),
     (dict(perception=Perception(latency_mode="sometimes")), "latency_mode must be one of"),
-    (dict(perception=Perception(0.1), draws=0), "draws must be an integer >= 1"),
+    (dict(perception=Perception(0.1), draws=0), "draws must be an integer in [1, 100000]"),
     (dict(perception=Perception(0.1), seed=1.5), "seed must be an integer"),
     (dict(draws=3), "draws > 1 needs perception"),
     (dict(perception=Perception(latency_s=0.3), draws=3), "draws > 1 needs perception"),
