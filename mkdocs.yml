@@ -43,6 +43,7 @@ validation:
 # Generated tables pulled into pages by snippets (`--8<-- "docs/rare/bench.md"`).
 not_in_nav: |
   /rare/*.md
+  /severity/*.md
 
 markdown_extensions:
   - admonition
@@ -93,6 +94,7 @@ nav:
       - Models: models.md
       - Scenarios: scenarios.md
       - ALKS catalogue scenario: alks.md
+      - Crash severity and criticality: severity.md
       - Imperfect perception: perception.md
       - Latency quantisation and boundary windows: quantisation.md
       - Monte Carlo and rare events: rare-events.md

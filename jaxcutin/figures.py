@@ -361,6 +361,44 @@ def crash_by_speed(results: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
+# ---- crash severity: the impact-speed distribution -------------------------------------
+
+def crash_severity_data(results: pd.DataFrame) -> dict:
+    """``{(grid, model): impact speeds (km/h) of that model's crashes}`` (one protocol)."""
+    hit = results[results["crash"]]
+    return {(rng, model): hit.loc[(hit["speed_range"] == rng) & (hit["model"] == model),
+                                  "impact_speed_kmh"].to_numpy()
+            for rng in ("low", "high") for model in models_of(results)}
+
+
+def crash_severity(results: pd.DataFrame, path: Path, protocol: str = "jrc") -> Path:
+    plt = _plt()
+    d = crash_severity_data(results)
+    models = models_of(results)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), constrained_layout=True)
+    for ax, rng in zip(axes, ("low", "high"), strict=True):
+        data = [d[(rng, m)] for m in models]
+        pos = np.arange(1, len(models) + 1)
+        shown = [k for k, v in enumerate(data) if len(v)]
+        box = ax.boxplot([data[k] for k in shown], positions=pos[shown], widths=0.6,
+                         patch_artist=True, showfliers=True, medianprops={"color": "black"},
+                         flierprops={"markersize": 2, "alpha": 0.4})
+        for patch, k in zip(box["boxes"], shown, strict=True):
+            patch.set_facecolor(style(models[k])[0])
+            patch.set_alpha(0.55)
+        means = [v.mean() if len(v) else np.nan for v in data]
+        ax.plot(pos, means, "D", color="black", ms=5)
+        ax.set_xticks(pos, [f"{m}\n{len(v):,} crashes" for m, v in zip(models, data,
+                                                                         strict=True)],
+                      fontsize=8)
+        ax.set_title(f"{rng} grid")
+        ax.set_ylabel("impact speed (km/h): relative speed at the first overlap")
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(f"Crash severity by model: impact-speed distribution of the crashes "
+                 f"(protocol {protocol}; box: quartiles, whiskers 1.5 IQR, diamond: mean)")
+    return _save(fig, path)
+
+
 def draw_all(runs, out: Path) -> dict:
     """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts)."""
     jrc = runs.results["jrc"]
@@ -372,6 +410,7 @@ def draw_all(runs, out: Path) -> dict:
         "profiles": profiles(runs.profiles, out / "fig_profiles_90_10.png", paper.PROFILE_CASE),
         "p_le": p_le(runs.profiles, out / "fig_p_le_90_10.png", paper.PROFILE_CASE),
         "crash_by_speed": crash_by_speed(runs.results, out / "fig_crash_by_ego_speed.png"),
+        "crash_severity": crash_severity(jrc, out / "fig_crash_severity.png"),
     }
     figs["dbn_vs_cc"], figs["dbn_vs_cc_counts"] = dbn_vs_cc(
         runs.results, out / "fig_dbn_vs_cc_70_10.png", *paper.DBN_VS_CC_PAIR)

@@ -182,6 +182,31 @@ def avoidance(results: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+IMPACT_KINDS = ("rear-end", "side", "corner")
+
+
+def severity(results: dict) -> pd.DataFrame:
+    """Crash severity (not in the paper): per protocol, model and grid, the crashes'
+    impact speed (the longitudinal relative speed at the first overlap, km/h: mean, median,
+    90th percentile, max) and how the boxes first met (rear-end: the gap along the lane
+    closed; side: the cut-in car moved into the ego's side; corner: both at once)."""
+    rows = []
+    for protocol, res in results.items():
+        for (model, rng), g in res.groupby(["model", "speed_range"], sort=False):
+            hit = g[g["crash"]]
+            v = hit["impact_speed_kmh"]
+            row = {"protocol": protocol, "model": model, "speed_range": rng,
+                   "crashes": len(hit), "mean_impact_kmh": _r(v.mean()) if len(hit) else np.nan,
+                   "median_impact_kmh": _r(v.median()) if len(hit) else np.nan,
+                   "p90_impact_kmh": _r(v.quantile(0.9)) if len(hit) else np.nan,
+                   "max_impact_kmh": _r(v.max()) if len(hit) else np.nan}
+            for kind in IMPACT_KINDS:
+                row[f"{kind.replace('-', '_')}_pct"] = (
+                    _r(100 * (hit["impact_type"] == kind).mean()) if len(hit) else np.nan)
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def markdown(df: pd.DataFrame) -> str:
     """A frame as a Markdown table (empty cells for missing values)."""
     def cell(v):
@@ -233,6 +258,12 @@ def readable(name: str, df: pd.DataFrame, protocol: str) -> list[tuple[str, pd.D
             ttc |= {"ttc_improvement_by_dbn_s": "TTC improvement by the DBN (s)"}
         return [("Crashes in the critical scenarios", _pick(df, crashes)),
                 ("Average TTC in the critical scenarios", _pick(df, ttc))]
+    if name == "crash_severity":
+        cols = {"model": "model", "speed_range": "grid", "crashes": "crashes",
+                "mean_impact_kmh": "mean impact (km/h)", "median_impact_kmh": "median (km/h)",
+                "p90_impact_kmh": "90th pct (km/h)", "rear_end_pct": "rear-end %",
+                "side_pct": "side %"}
+        return [("Crash severity: impact speed of the crashes", _pick(df, cols))]
     # crash_avoidance
     ego = {"ego_kmh": "ego (km/h)"}
     avoid = {"cc_avoidance_pct": "CC_human_driver avoids %", "dbn_avoidance_pct":
@@ -260,6 +291,7 @@ TABLES = {
     "crash_percentage": "Crash Percentage by Models",
     "critical_scenarios": "Model Performance Statistics Across Some of the Critical Scenarios",
     "crash_avoidance": "Crash Avoidance Rate and Average Minimum TTC at different Ego Speeds",
+    "crash_severity": "Crash severity: impact speed by model (not in the paper)",
 }
 
 
@@ -267,7 +299,8 @@ def tables(runs: Runs, printed: pd.DataFrame | None = None) -> dict[str, pd.Data
     printed = paper.tables() if printed is None else printed
     return {"crash_percentage": crash_percentage(runs.results, printed),
             "critical_scenarios": critical_scenarios(runs.results, printed),
-            "crash_avoidance": avoidance(runs.results)}
+            "crash_avoidance": avoidance(runs.results),
+            "crash_severity": severity(runs.results)}
 
 
 # ---- the whole command -------------------------------------------------------------------
@@ -355,6 +388,15 @@ def write_report(out: Path, runs: Runs, tabs: dict, figs: dict) -> Path:
     cc_end = ended_early_ttc(runs.results["jrc"], "CC_human_driver")
     dbn_end = ended_early_ttc(runs.results["jrc"], "DBN")
     same = same_as_cc(runs.results["full"])
+    sev = tabs["crash_severity"]
+    sev = sev[sev["protocol"] == "jrc"]
+    worst = sev.loc[sev["mean_impact_kmh"].idxmax()]
+    mildest = sev.loc[sev["mean_impact_kmh"].idxmin()]
+    sev_text = (f"under `jrc` the hardest crashes on average are {worst['model']}'s on the "
+                f"{worst['speed_range']} grid ({worst['mean_impact_kmh']:.1f} km/h), the "
+                f"mildest {mildest['model']}'s on the {mildest['speed_range']} grid "
+                f"({mildest['mean_impact_kmh']:.1f} km/h). A model with fewer crashes can "
+                "still have the harder ones.")
     same_text = "; ".join(f"at {r['pair']} it reacts earlier in {r['earlier']} cases, "
                           f"{r['earlier_crash']} of which both models crash anyway"
                           for r in same)
@@ -491,5 +533,21 @@ with the first unsafe steps and the crashes of the DBN and of CC_human_driver. L
 where P(LE) crosses the threshold against the DBN's first unsafe step (its lateral
 danger, once the TTC is no longer above 2 s) and CC_human_driver's, which waits for
 the cars to overlap laterally.
+
+## 10. Crash severity (not in the paper)
+
+A crash at 2 km/h and one at 60 km/h count the same in every table above. Here each
+crash is weighed by its impact speed: the longitudinal relative speed of the two cars at
+the sample where their boxes first overlap (`impact_speed_kmh` in the results), and how
+they met (`impact_type`: rear-end where the gap along the lane closed, side where the
+cut-in car moved into the ego's side, corner where both closed in the same step).
+
+{table("crash_severity", "jrc")}
+Under `full`:
+
+{table("crash_severity", "full")}
+![crash severity]({figs["crash_severity"].name})
+
+Look at the boxes' heights, not only their counts: {sev_text}
 """
     return io.replace_atomic(out / "report.md", lambda f: f.write(text), mode="w")

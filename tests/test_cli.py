@@ -50,7 +50,7 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
     summ = pd.read_csv(out / "summary.csv")
     assert list(summ.columns) == ["scenario", "model", "protocol", "speed_range", "ego_kmh",
                                   "cut_in_kmh", "cases", "crashes", "crash_pct", "avg_min_ttc",
-                                  "ended_early"]
+                                  "ended_early", "mean_impact_kmh"]
     # the cases CC_human_driver ended early are among those averaged, and counted beside
     assert (summ["ended_early"] <= summ["cases"] - summ["crashes"]).all()
     assert summ["ended_early"].sum() > 0

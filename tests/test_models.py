@@ -241,7 +241,8 @@ def test_trace_columns_keep_the_documented_order():
         "step", "time_s", "active", "ego_x_m", "ego_v_mps", "cut_x_m", "cut_y_m",
         "cut_vy_mps", "ego_v_next_mps", "decel_mps2", "model_decel_mps2", "safe",
         "safe_after", "crash_after", "ttc_s", "gap_long_m", "gap_lat_m", "cfs", "pfs",
-        "lateral_danger", "p_le", "predicted_ahead", "safe_lat", "safe_long", "jerk_mps3"]
+        "headway_m", "thw_s", "a_long_req_mps2", "ttc_lane_s", "lateral_danger", "p_le",
+        "predicted_ahead", "safe_lat", "safe_long", "jerk_mps3"]
     lane, _ = jaxcutin.lane_trace("cut_out", "FSM", velocity=60, front_distance=30,
                                   lateral_velocities=-1)
     assert list(lane.columns) == [

@@ -67,7 +67,7 @@ def test_critical_and_avoidance_tables_equal_sweep(reproduced, swept):
 def test_report_shows_every_table_and_figure(reproduced):
     report = (reproduced / "report.md").read_text()
     pngs = sorted(p.name for p in reproduced.glob("*.png"))
-    assert len(pngs) == 7
+    assert len(pngs) == 8
     for name in pngs:
         assert f"]({name})" in report
         image = mpimg.imread(reproduced / name)
@@ -135,3 +135,25 @@ SHARED_TABLES = Path(__file__).resolve().parents[2] / "shared" / "paper" / "pape
 @pytest.mark.skipif(not SHARED_TABLES.exists(), reason="no shared/ beside the checkout")
 def test_packaged_paper_tables_are_the_shared_ones():
     pd.testing.assert_frame_equal(paper.tables(), pd.read_csv(SHARED_TABLES))
+
+
+def test_crash_severity_table_and_figure_are_the_sweep(reproduced, swept):
+    table = pd.read_csv(reproduced / "crash_severity.csv")
+    assert len(table) == 2 * 5 * 2
+    for row in table.itertuples():
+        res = swept[row.protocol]
+        g = res[(res["model"] == row.model) & (res["speed_range"] == row.speed_range)
+                & res["crash"]]
+        assert row.crashes == len(g) > 0
+        assert row.mean_impact_kmh == round(float(g["impact_speed_kmh"].mean()), 2)
+        shares = row.rear_end_pct + row.side_pct + row.corner_pct
+        assert abs(shares - 100) < 0.02  # every crash has one of the three kinds
+    data = figures.crash_severity_data(swept["jrc"])
+    jrc = swept["jrc"]
+    for (rng, model), v in data.items():
+        want = jrc[(jrc["model"] == model) & (jrc["speed_range"] == rng) & jrc["crash"]]
+        np.testing.assert_array_equal(v, want["impact_speed_kmh"].to_numpy())
+    # the docs page's table is this run's (regenerate: see docs/severity.md)
+    md = reproduce.markdown(reproduce.readable("crash_severity", table, "jrc")[0][1])
+    page = Path(__file__).resolve().parents[1] / "docs" / "severity" / "severity_jrc.md"
+    assert page.read_text() == md

@@ -245,6 +245,38 @@ class World(NamedTuple):
     cut_sum_y: jax.Array
     crash_type: jax.Array  # 0 none, 1 the ego ahead at the first overlap, 2 behind
     min_sep_m: jax.Array  # the danger score: min over driven steps of max(lon gap, lat gap)
+    m: Measures  # crash severity and criticality measures (exact runs; NaN in smooth ones)
+
+
+class Measures(NamedTuple):
+    """Crash severity and CommonRoad-CriMe's criticality measures, folded over a case.
+
+    The TTC of sample ``k`` reads the ego's acceleration as CriMe does (``np.gradient``
+    of its speeds: a central difference), so it is known one step later: ``pending``,
+    ``hw_prev``, ``v1`` and ``v2`` carry sample ``k - 1`` to step ``k``.
+    """
+
+    impact_kmh: jax.Array  # |ego speed - cut-in speed| at the first overlap (NaN: none)
+    impact_type: jax.Array  # 0 none, 1 rear-end, 2 side, 3 corner (IMPACT_TYPES)
+    prev_lat_gap_m: jax.Array  # the gaps at the previous sample (inf before the first)
+    prev_lon_gap_m: jax.Array
+    v1: jax.Array  # the ego's speed at the previous sample (NaN before the first)
+    v2: jax.Array  # ... and at the one before (NaN before the second)
+    hw_prev: jax.Array  # the previous sample's headway (inf: none)
+    pending: jax.Array  # bool: the previous sample was driven (its TTC still to fold)
+    min_hw_m: jax.Array  # min headway over driven samples (inf: never one)
+    min_thw_s: jax.Array
+    max_req_decel_mps2: jax.Array  # max of -ALongReq over driven samples
+    tet_s: jax.Array  # time exposed: driven samples with lane TTC <= TET_TAU_S, times dt
+    tit_s2: jax.Array  # time integrated: sum of (TET_TAU_S - lane TTC) dt over those
+
+
+def _measures0(zero) -> Measures:
+    inf, nan = zero + jnp.inf, zero + jnp.nan
+    return Measures(impact_kmh=nan, impact_type=jnp.array(0, jnp.int32), prev_lat_gap_m=inf,
+                    prev_lon_gap_m=inf, v1=nan, v2=nan, hw_prev=inf,
+                    pending=jnp.zeros((), bool), min_hw_m=inf, min_thw_s=inf,
+                    max_req_decel_mps2=zero, tet_s=zero, tit_s2=zero)
 
 
 def _reverse_cumsum(terms, count, size):
@@ -327,6 +359,87 @@ def separation_m(o: Obs):
     return jnp.maximum(lon_gap_m(o), lat_gap_m(o))
 
 
+# ---- crash severity and criticality measures (CommonRoad-CriMe's catalogue) ------------
+
+LANE_WIDTH_M = CUT_Y0_M  # both lanes 3.5 m wide: the cut-in car starts on its lane's centre
+TET_TAU_S = 2.0  # TET/TIT's TTC threshold (CriMe's default, ``time.tau``)
+KMH_PER_MPS = 3.6
+IMPACT_TYPES = {0: "", 1: "rear-end", 2: "side", 3: "corner"}
+
+
+def headway_m(o: Obs):
+    """CriMe's distance headway (HW): the bumper-to-bumper gap to the cut-in car while its box
+    reaches into the ego's lane (centre y = 0) and it is ahead; inf otherwise."""
+    in_lane = jnp.abs(o.cut_y_m) - o.cut_width_m / 2 <= LANE_WIDTH_M / 2
+    gap = (o.cut_x_m - o.ego_x_m) - o.length_m / 2 - o.cut_length_m / 2
+    return jnp.where(in_lane & (gap >= 0), gap, jnp.inf)
+
+
+def time_headway_s(hw, v):
+    """Time headway: the headway over the ego's speed (inf without a headway or at rest).
+    CriMe's THW instead counts the steps until the ego's front reaches the point where the
+    other car's rear is now (tests/test_crime.py: never less than this, equal up to a step
+    where the ego keeps its speed)."""
+    ok = jnp.isfinite(hw) & (v > 0)
+    return jnp.where(ok, jnp.where(ok, hw, 0) / jnp.where(ok, v, 1), jnp.inf)
+
+
+def a_long_req_mps2(hw, v_ego, v_cut):
+    """CriMe's ALongReq (acceleration mode 1, the cut-in car at constant speed):
+    ``-(v_cut - v_ego)^2 / (2 HW)`` while the gap closes, else 0. (CriMe applies the formula
+    to an opening gap too; see tests/test_crime.py.)"""
+    ok = jnp.isfinite(hw) & (v_ego > v_cut)
+    dv = v_cut - v_ego
+    return jnp.where(ok, -(dv * dv) / (2 * jnp.where(ok, hw, 1)), jnp.zeros_like(dv))
+
+
+def ego_accel_mps2(v_prev, v, v_next, dt):
+    """The ego's acceleration at a sample as CriMe reads it (``np.gradient`` of the speeds):
+    central, one-sided at the first sample (``v_prev`` NaN)."""
+    return jnp.where(jnp.isnan(v_prev), (v_next - v) / dt, (v_next - v_prev) / (2 * dt))
+
+
+def lane_ttc_s(hw, v_ego, a_ego, v_cut):
+    """CriMe's TTC: along the lane, constant accelerations (the cut-in car's is 0), from the
+    headway; inf without one or where the gap does not close."""
+    has = jnp.isfinite(hw)
+    d = jnp.where(has, hw, 0)
+    dv = v_cut - v_ego
+    da = -a_ego
+    disc = dv * dv - 2 * d * da
+    da_safe = jnp.where(da == 0, 1, da)
+    t_const = -(d / jnp.where(dv == 0, 1, dv))
+    t_acc = -(dv / da_safe) - jnp.sqrt(jnp.maximum(disc, 0)) / da_safe
+    accel = ((dv < 0) & (da != 0)) | ((dv >= 0) & (da < 0))
+    ttc = jnp.where((dv < 0) & (jnp.abs(da) <= 0.1), t_const,
+                    jnp.where(disc < 0, jnp.inf, jnp.where(accel, t_acc, jnp.inf)))
+    return jnp.where(has, ttc, jnp.inf)
+
+
+def fold_measures(c: CutInCases, m: Measures, o: Obs, v, hit_first, driven) -> Measures:
+    """The measures after sample ``k`` (``o``, the ego's speed ``v``): the first overlap's
+    impact, the driven sample's headway measures, and sample ``k - 1``'s lane TTC."""
+    dt = 1.0 / c.freq_hz
+    lat, lon = lat_gap_m(o), lon_gap_m(o)
+    kind = jnp.where(m.prev_lat_gap_m < 0, 1, jnp.where(m.prev_lon_gap_m < 0, 2, 3))
+    hw = headway_m(o)
+    # sample k - 1's TTC, now that its next speed (v) is known
+    ttc = lane_ttc_s(m.hw_prev, m.v1, ego_accel_mps2(m.v2, m.v1, v, dt), c.cut_v_mps)
+    exposed = m.pending & (ttc <= TET_TAU_S)
+    return Measures(
+        impact_kmh=jnp.where(hit_first, jnp.abs(v - c.cut_v_mps) * KMH_PER_MPS, m.impact_kmh),
+        impact_type=jnp.where(hit_first, kind, m.impact_type).astype(jnp.int32),
+        prev_lat_gap_m=lat, prev_lon_gap_m=lon, v1=v, v2=m.v1, hw_prev=hw, pending=driven,
+        min_hw_m=jnp.where(driven, jnp.fmin(m.min_hw_m, hw), m.min_hw_m),
+        min_thw_s=jnp.where(driven, jnp.fmin(m.min_thw_s, time_headway_s(hw, v)), m.min_thw_s),
+        max_req_decel_mps2=jnp.where(
+            driven, jnp.fmax(m.max_req_decel_mps2, -a_long_req_mps2(hw, v, c.cut_v_mps)),
+            m.max_req_decel_mps2),
+        tet_s=m.tet_s + jnp.where(exposed, dt, jnp.zeros_like(dt)),
+        tit_s2=m.tit_s2 + jnp.where(exposed, (TET_TAU_S - ttc) * dt, jnp.zeros_like(dt)),
+    )
+
+
 class CutIn(Scenario):
     name = "cut_in"
     case_columns = CASE_COLUMNS
@@ -338,8 +451,9 @@ class CutIn(Scenario):
     horizon_steps = HORIZON_SAMPLES
     result_columns = (
         "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
-        "crash", "crash_type", "min_ttc", "ended_early", "pfs", "cfs",
-        "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
+        "crash", "crash_type", "impact_speed_kmh", "impact_type", "min_ttc", "ended_early",
+        "pfs", "cfs", "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
+        "min_thw_s", "min_headway_m", "max_req_decel_mps2", "tet_s", "tit_s2",
     )
     one_case_flags = {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
                       "long_dist": "--front-distance", "lat_vel": "--lateral-speed"}
@@ -384,7 +498,8 @@ class CutIn(Scenario):
         ego_x0 = jnp.where(c.lead_len > 0, lead.ego_x_m[0], zero)
         ego_next = jnp.concatenate([lead.ego_x_m[1:], jnp.zeros((1,), zero.dtype)])
         world = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=zero,
-                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero + NO_SEP_M)
+                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero + NO_SEP_M,
+                      m=_measures0(zero))
         return ego_x0, world, n_lead, LeadSample(lead.cut_x_m, lead.cut_y_m, ego_next)
 
     def observe(self, c: CutInCases, carry, k, lead):
@@ -407,10 +522,13 @@ class CutIn(Scenario):
     def advance(self, c: CutInCases, carry, scene, hit, k, lead, model):
         w = carry.world
         op = ops.current()
+        hit_first = op.and_(hit, op.not_(carry.crash))
         crash_type = op.where(
-            op.and_(hit, op.not_(carry.crash)),
-            jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2), w.crash_type,
+            hit_first, jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2), w.crash_type,
         )
+        # the measures read exact runs only (smooth runs differentiate other outputs)
+        measures = w.m if op.smooth else fold_measures(
+            c, w.m, scene.obs, carry.ego_v_mps, hit_first, scene.controlled)
         # The next index: the simulated sample, or the ego's plan once the loop has
         # ended (only a model that stops early ever reads the plan).
         main = k >= c.lead_len  # index k + 1 is in the main profile
@@ -432,6 +550,7 @@ class CutIn(Scenario):
             crash_type=crash_type,
             min_sep_m=op.where(scene.controlled, jnp.fmin(w.min_sep_m, separation_m(scene.obs)),
                                w.min_sep_m),
+            m=measures,
         )
         return world, plan
 
@@ -444,7 +563,7 @@ class CutIn(Scenario):
 
         def at(sum_y, k, lead_k):
             w = World(plan_sum=zero, cut_sum_x=zero, cut_sum_y=sum_y,
-                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero)
+                      crash_type=jnp.array(0, jnp.int32), min_sep_m=zero, m=_measures0(zero))
             _, y, vy = cut_in_state(c, lead_k, w, k)
             return _next_sum_y(c, sum_y, k), (y, vy)
 
@@ -470,10 +589,26 @@ class CutIn(Scenario):
             "ttc_s": scene.ttc_s,
             "gap_long_m": (o.cut_x_m - carry.ego_x_m) - c.length_m / 2 - c.length_m / 2,
             "gap_lat_m": lat_gap_m(o), "cfs": base["cfs"], "pfs": base["pfs"],
+            **self._row_measures(c, carry, new, o),
         }
 
+    @staticmethod
+    def _row_measures(c: CutInCases, carry, new, o: Obs) -> dict:
+        """The trace's criticality columns at this sample (the lane TTC reads the next
+        speed, which the step has just set)."""
+        hw, v = headway_m(o), carry.ego_v_mps
+        a = ego_accel_mps2(carry.world.m.v1, v, new.ego_v_mps, 1.0 / c.freq_hz)
+        return {"headway_m": hw, "thw_s": time_headway_s(hw, v),
+                "a_long_req_mps2": a_long_req_mps2(hw, v, c.cut_v_mps),
+                "ttc_lane_s": lane_ttc_s(hw, v, a, c.cut_v_mps)}
+
     def outcome(self, world: World) -> dict:
-        return {"crash_type": world.crash_type, "min_sep_m": world.min_sep_m}
+        m = world.m
+        return {"crash_type": world.crash_type, "min_sep_m": world.min_sep_m,
+                "impact_speed_kmh": m.impact_kmh, "impact_type": m.impact_type,
+                "min_thw_s": m.min_thw_s, "min_headway_m": m.min_hw_m,
+                "max_req_decel_mps2": m.max_req_decel_mps2, "tet_s": m.tet_s,
+                "tit_s2": m.tit_s2}
 
     def trace_frame(self, df: pd.DataFrame) -> pd.DataFrame:
         """Every index the reference's arrays hold (the last sample too, and the plan
@@ -492,6 +627,9 @@ class CutIn(Scenario):
         res.insert(1, "protocol", protocol)
         res["crash"] = np.asarray(out["crash"])
         res["crash_type"] = np.asarray(out["crash_type"]).astype(np.int64)
+        res["impact_speed_kmh"] = np.asarray(out["impact_speed_kmh"], dtype=np.float64)
+        res["impact_type"] = np.array(list(IMPACT_TYPES.values()), dtype=object)[
+            np.asarray(out["impact_type"]).astype(np.int64)]
         res["min_ttc"] = np.asarray(out["min_ttc_s"], dtype=np.float64)
         # the model's early stop ended the loop before its last step (protocol jrc); the
         # later samples are the ego's never-driven plan, which the minTTC reads
@@ -500,14 +638,19 @@ class CutIn(Scenario):
         nan = np.full(len(frame), np.nan)
         for k in ("pfs", "cfs"):
             res[k] = np.asarray(out[k], dtype=np.float64) if model.writes_fuzzy else nan
-        for k in ("peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s"):
+        for k in ("peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s", "max_req_decel_mps2",
+                  "tet_s", "tit_s2"):
             res[k] = np.asarray(out[k], dtype=np.float64)
+        for k in ("min_thw_s", "min_headway_m"):  # never a headway: empty, not inf
+            v = np.asarray(out[k], dtype=np.float64)
+            res[k] = np.where(np.isinf(v), np.nan, v)
         return res[list(self.result_columns)]
 
     def summary(self, results: pd.DataFrame) -> pd.DataFrame:
         """Per (model, protocol, range, ego, cut-in): cases, crashes, crash %, mean
         minTTC of the non-crash cases (as the paper's tables average it: the cases a
-        model ended early included), and how many of those non-crash cases ended early."""
+        model ended early included), how many of those non-crash cases ended early, and
+        the crashes' mean impact speed (km/h; empty without a crash)."""
         keys = ["model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh"]
         g = results.groupby(keys, sort=False)
         out = g.agg(cases=("crash", "size"), crashes=("crash", "sum")).reset_index()
@@ -516,6 +659,10 @@ class CutIn(Scenario):
         safe = safe.agg(avg_min_ttc=("min_ttc", "mean"), ended_early=("ended_early", "sum"))
         out = out.merge(safe.reset_index(), on=keys, how="left")
         out["ended_early"] = out["ended_early"].fillna(0).astype(np.int64)
+        if "impact_speed_kmh" in results.columns:  # frames from before the column: none
+            hit = results[results["crash"]].groupby(keys, sort=False)
+            impact = hit["impact_speed_kmh"].mean().rename("mean_impact_kmh").reset_index()
+            out = out.merge(impact, on=keys, how="left")
         return out
 
     def jrc_frames(self, results: pd.DataFrame):
@@ -548,8 +695,9 @@ class CutIn(Scenario):
     def describe(self, model, outcome) -> list[str]:
         fu = outcome["first_unsafe_s"]
         lines = [
-            f"crash: yes, {CRASH_TYPES[int(outcome['crash_type'])]}" if outcome["crash"]
-            else "crash: no",
+            f"crash: yes, {CRASH_TYPES[int(outcome['crash_type'])]}; impact "
+            f"{outcome['impact_speed_kmh']:.1f} km/h, {outcome['impact_type']}"
+            if outcome["crash"] else "crash: no",
             f"minTTC: {outcome['min_ttc']:.3f} s" + (
                 " (the case ended early: the later samples are the ego's plan, never driven)"
                 if outcome["ended_early"] else ""),
@@ -559,6 +707,12 @@ class CutIn(Scenario):
         ]
         if model.writes_fuzzy:
             lines.append(f"PFS max {outcome['pfs']:.3f}, CFS max {outcome['cfs']:.3f}")
+        hw, thw = outcome["min_headway_m"], outcome["min_thw_s"]
+        lines.append(
+            ("min headway: none (the cut-in car never ahead in the ego's lane)" if pd.isna(hw)
+             else f"min headway: {hw:.2f} m, min THW: {thw:.2f} s") +
+            f"; TET {outcome['tet_s']:.1f} s, TIT {outcome['tit_s2']:.2f} s^2 "
+            f"(lane TTC <= {TET_TAU_S:g} s)")
         return lines
 
 
