@@ -130,8 +130,15 @@ def test_jit_equals_no_jit(model):
     with jax.disable_jit():
         plain = engine._run(scn, m, scn.static(cases), False, params, cases)
     assert jitted.keys() == plain.keys()
+    # Eager mode sums the lead-in positions in another order (the trace's ego_x_m already
+    # differs in its last bits); the decisions and JRC-FSM's outputs do not feel it, the
+    # continuous criticality measures (headway, THW, ALongReq, TIT) do: to 1e-12.
+    measures = {"min_headway_m", "min_thw_s", "max_req_decel_mps2", "tet_s", "tit_s2"}
     for k in jitted:
-        np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(plain[k]))
+        if k in measures:
+            np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(plain[k]), rtol=1e-12)
+        else:
+            np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(plain[k]))
 
 
 @pytest.mark.parametrize("model", BASELINES)
