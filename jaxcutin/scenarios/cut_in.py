@@ -252,18 +252,17 @@ class Measures(NamedTuple):
     """Crash severity and CommonRoad-CriMe's criticality measures, folded over a case.
 
     The TTC of sample ``k`` reads the ego's acceleration as CriMe does (``np.gradient``
-    of its speeds: a central difference), so it is known one step later: ``pending``,
-    ``hw_prev``, ``v1`` and ``v2`` carry sample ``k - 1`` to step ``k``.
+    of its speeds: a central difference), so it is known one step later: ``hw_prev``,
+    ``v1`` and ``v2`` carry sample ``k - 1`` to step ``k``.
     """
 
     impact_kmh: jax.Array  # |ego speed - cut-in speed| at the first overlap (NaN: none)
     impact_type: jax.Array  # 0 none, 1 rear-end, 2 side, 3 corner (IMPACT_TYPES)
-    prev_lat_gap_m: jax.Array  # the gaps at the previous sample (inf before the first)
-    prev_lon_gap_m: jax.Array
+    kind_now: jax.Array  # the impact type an overlap at the next sample would have: from
+    # which gap was already negative at this one (3, corner, before the first sample)
     v1: jax.Array  # the ego's speed at the previous sample (NaN before the first)
     v2: jax.Array  # ... and at the one before (NaN before the second)
-    hw_prev: jax.Array  # the previous sample's headway (inf: none)
-    pending: jax.Array  # bool: the previous sample was driven (its TTC still to fold)
+    hw_prev: jax.Array  # the previous sample's headway (inf: none, or not driven: no TTC)
     min_hw_m: jax.Array  # min headway over driven samples (inf: never one)
     min_thw_s: jax.Array
     max_req_decel_mps2: jax.Array  # max of -ALongReq over driven samples
@@ -273,9 +272,9 @@ class Measures(NamedTuple):
 
 def _measures0(zero) -> Measures:
     inf, nan = zero + jnp.inf, zero + jnp.nan
-    return Measures(impact_kmh=nan, impact_type=jnp.array(0, jnp.int32), prev_lat_gap_m=inf,
-                    prev_lon_gap_m=inf, v1=nan, v2=nan, hw_prev=inf,
-                    pending=jnp.zeros((), bool), min_hw_m=inf, min_thw_s=inf,
+    return Measures(impact_kmh=nan, impact_type=jnp.array(0, jnp.int32),
+                    kind_now=jnp.array(3, jnp.int32), v1=nan, v2=nan, hw_prev=inf,
+                    min_hw_m=inf, min_thw_s=inf,
                     max_req_decel_mps2=zero, tet_s=zero, tit_s2=zero)
 
 
@@ -421,15 +420,15 @@ def fold_measures(c: CutInCases, m: Measures, o: Obs, v, hit_first, driven) -> M
     impact, the driven sample's headway measures, and sample ``k - 1``'s lane TTC."""
     dt = 1.0 / c.freq_hz
     lat, lon = lat_gap_m(o), lon_gap_m(o)
-    kind = jnp.where(m.prev_lat_gap_m < 0, 1, jnp.where(m.prev_lon_gap_m < 0, 2, 3))
+    kind = jnp.where(lat < 0, 1, jnp.where(lon < 0, 2, 3)).astype(jnp.int32)
     hw = headway_m(o)
     # sample k - 1's TTC, now that its next speed (v) is known
     ttc = lane_ttc_s(m.hw_prev, m.v1, ego_accel_mps2(m.v2, m.v1, v, dt), c.cut_v_mps)
-    exposed = m.pending & (ttc <= TET_TAU_S)
+    exposed = ttc <= TET_TAU_S  # an undriven sample has no headway, so its TTC is inf
     return Measures(
         impact_kmh=jnp.where(hit_first, jnp.abs(v - c.cut_v_mps) * KMH_PER_MPS, m.impact_kmh),
-        impact_type=jnp.where(hit_first, kind, m.impact_type).astype(jnp.int32),
-        prev_lat_gap_m=lat, prev_lon_gap_m=lon, v1=v, v2=m.v1, hw_prev=hw, pending=driven,
+        impact_type=jnp.where(hit_first, m.kind_now, m.impact_type),
+        kind_now=kind, v1=v, v2=m.v1, hw_prev=jnp.where(driven, hw, jnp.inf),
         min_hw_m=jnp.where(driven, jnp.fmin(m.min_hw_m, hw), m.min_hw_m),
         min_thw_s=jnp.where(driven, jnp.fmin(m.min_thw_s, time_headway_s(hw, v)), m.min_thw_s),
         max_req_decel_mps2=jnp.where(
