@@ -226,6 +226,12 @@ def compared():
             cut_v = cases.cut_in_kmh[ci] / 3.6
             jobs.append((tr, cut_v, _picks(tr)))
             meta.append((model, ci, tr, outcomes.iloc[ci], cut_v))
+    # commonroad_reach builds a Cython module with pyximport into ~/.pyxbld on first
+    # import (and again whenever a fresh venv's source is newer than the built file):
+    # two workers importing it at once race on that file ("file too short", CI of
+    # 2026-12-17). Importing it here first builds it once; the workers then load it.
+    import commonroad_crime.measure  # noqa: F401
+
     # spawned workers: JAX's threads in this process make fork unsafe
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(_crime, jobs, chunksize=4))
