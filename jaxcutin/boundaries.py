@@ -120,7 +120,8 @@ def _outcomes(model: str, frame: pd.DataFrame, params, protocol: str, dtype: str
               size: int = 0) -> dict:
     """Crash and type of each case; run padded to ``size`` cases, so that batches of
     different sizes share one compiled program."""
-    execute, _ = api.prepare("cut_in", model, frame, params, dtype, protocol, min_cases=size)
+    execute, _ = api.prepare("cut_in", model, frame, params, dtype, protocol, min_cases=size,
+                             measures=False)  # reads the crash and its type only
     out = execute()
     return {"crash": np.asarray(out["crash"]), "crash_type": np.asarray(out["crash_type"])}
 

@@ -165,7 +165,7 @@ def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None, se
     else:
         cfs, pfs = carry.cfs, carry.pfs
 
-    world, plan = scn.advance(c, carry, scene, hit, k, lead, model)
+    world, plan = scn.advance(c, carry, scene, hit, k, lead, model, v_next)
     ego_x_next = carry.ego_x_m + v_next / c.freq_hz
     ego_v_next = v_next
     if plan is not None:  # where the model does not drive, the ego follows its plan
@@ -350,7 +350,8 @@ def true_tracks(scn, static, cases):
 
     def one(c, carry, k, lead):
         scene = scn.observe(c, carry, k, lead)
-        world, _ = scn.advance(c, carry, scene, no_hit, k, lead, model)
+        world, _ = scn.advance(c, carry, scene, no_hit, k, lead, model,
+                               carry.ego_v_mps)
         candidates, which = scn.watched(scene)
         return carry._replace(world=world), (
             tuple(tuple(percep.observed(o)) for o in candidates), which)

@@ -106,7 +106,8 @@ class Simulator:
             # lateral speeds share no pre-pass (share=False keeps the program's shape fixed)
             size = min(self.batch, max(256, 1 << (len(part) - 1).bit_length()))
             execute, _ = api.prepare("cut_in", self.model, part, self.params, self.dtype,
-                                     self.protocol, min_cases=size, share=False)
+                                     self.protocol, min_cases=size, share=False,
+                                     measures=False)  # reads the crash and score only
             out = execute()
             crash.append(np.asarray(out["crash"], bool))
             score.append(np.asarray(out["min_sep_m"], np.float64))

@@ -62,8 +62,8 @@ def _median_time(fn, runs: int) -> tuple[float, float]:
     return float(np.median(times)), float(min(times))
 
 
-def _grid(scen: str, speed_range: str, name: str, params, dtype):
-    scn = jaxcutin.scenarios.get(scen)
+def _grid(scen, speed_range: str, name: str, params, dtype):
+    scn = api.check_scenario(scen)  # a name, or a Scenario (cut_in.CRASH_ONLY)
     frame = scn.case_frame(speed_range)
     m = jaxcutin.models.get(name)
     p = m.params_cls() if params is None else params

@@ -90,3 +90,27 @@ def test_summary_has_the_mean_impact_speed(traced):
             assert row.mean_impact_kmh == pytest.approx(crashed["impact_speed_kmh"].mean())
         else:
             assert math.isnan(row.mean_impact_kmh)
+
+
+@pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
+def test_crash_only_scenario_gives_the_same_crashes_and_scores(model):
+    """The callers that read only the crash and the danger score (rare events, crash
+    boundaries) run the cut-in scenario without the measures: those outputs bit for bit
+    the full scenario's, the measures left at their start values."""
+    from jaxcutin import api
+
+    rng = np.random.default_rng(5)
+    ego = rng.uniform(10, 130, 300)
+    frame = pd.DataFrame({"ego_kmh": ego, "cut_in_kmh": ego * rng.uniform(0, 0.95, 300),
+                          "long_dist": rng.uniform(1, 80, 300),
+                          "lat_vel": rng.uniform(0, 2.5, 300)})
+    full = api.prepare("cut_in", model, frame, share=False)[0]()
+    lean = api.prepare("cut_in", model, frame, share=False, measures=False)[0]()
+    assert 20 < int(np.sum(full["crash"])) < 280  # both outcomes present
+    for k in ("crash", "crash_type", "min_sep_m", "min_ttc_s", "steps", "first_unsafe_s"):
+        np.testing.assert_array_equal(np.asarray(lean[k]), np.asarray(full[k]), err_msg=k)
+    assert np.isnan(np.asarray(lean["impact_speed_kmh"])).all()
+    assert (np.asarray(lean["tet_s"]) == 0).all()
+    assert np.isfinite(np.asarray(full["impact_speed_kmh"])).sum() == np.sum(full["crash"])
+    assert cut_in.SCENARIO.crash_only() is cut_in.SCENARIO.crash_only()
+    assert cut_in.SCENARIO.crash_only().measures is False and cut_in.SCENARIO.measures

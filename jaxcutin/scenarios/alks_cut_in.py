@@ -403,7 +403,7 @@ class AlksCutIn(Scenario):
         return Scene(obs=o, active=active, controlled=controlled, valid=valid, ends=None,
                      ttc_s=None, extra=None)
 
-    def advance(self, c: AlksCases, carry, scene, hit, k, lead, model):
+    def advance(self, c: AlksCases, carry, scene, hit, k, lead, model, v_next):
         w = carry.world
         op = ops.current()
         o = scene.obs

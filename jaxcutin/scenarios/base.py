@@ -22,9 +22,10 @@ Kernel methods (pure, scalars of one case; called inside the jitted scan):
     loop indices of the whole scan (lead-in included).
 ``observe(c, carry, k, lead) -> Scene``
     what the model reads at index ``k`` and the step's masks.
-``advance(c, carry, scene, hit, k, lead, model) -> (world, plan)``
+``advance(c, carry, scene, hit, k, lead, model, v_next) -> (world, plan)``
     the scenario's state at ``k + 1``; ``plan`` is the ego's ``(x, v)`` where the
-    model does not drive it, or None where the model always drives.
+    model does not drive it, or None where the model always drives. ``v_next``: the
+    ego's speed at ``k + 1`` as the step's control set it (where the model drives).
 ``fold_surrogates(carry, scene, chk, keep) -> (cfs, pfs)``
     how FSM's PFS/CFS of this step enter the outputs.
 ``row(c, carry, new, scene, chk, base) -> dict``
@@ -179,10 +180,18 @@ class Scenario:
         ended (``~carry.done``), and ``ends`` must not fire with the model's stop."""
         raise NotImplementedError
 
-    def advance(self, c, carry, scene, hit, k, lead, model):
+    def advance(self, c, carry, scene, hit, k, lead, model, v_next):
         """``(world, plan)``: the scenario's state at ``k + 1`` and the ego's ``(x, v)``
-        plan where the model does not drive it (None: the model always drives)."""
+        plan where the model does not drive it (None: the model always drives).
+        ``v_next`` is the ego's speed at ``k + 1`` that the step's control set (read it
+        where the model drives: elsewhere the plan's speed replaces it)."""
         raise NotImplementedError
+
+    def crash_only(self) -> Scenario:
+        """This scenario computing only what the crash, its type, the danger score and the
+        minTTC need (for callers that read nothing else: rare events, crash boundaries);
+        the same numbers for those. Default: itself (no extra measures to drop)."""
+        return self
 
     def watched(self, scene):
         """``(candidates, which)``: the vehicles the ego may watch at this index (each an

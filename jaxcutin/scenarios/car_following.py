@@ -90,7 +90,7 @@ class CarFollowing(_lane.LaneScenario):
         return Scene(obs=o, active=active, controlled=active, valid=active,
                      ends=(carry.ego_v_mps == 0) | overlap(o), ttc_s=None, extra=None)
 
-    def advance(self, c: CarFollowingCases, carry, scene, hit, k, lead, model):
+    def advance(self, c: CarFollowingCases, carry, scene, hit, k, lead, model, v_next):
         w = carry.world
         crash_end = hit & ~(carry.ego_v_mps == 0)
         world = World(

@@ -252,8 +252,8 @@ class Measures(NamedTuple):
     """Crash severity and CommonRoad-CriMe's criticality measures, folded over a case.
 
     The TTC of sample ``k`` reads the ego's acceleration as CriMe does (``np.gradient``
-    of its speeds: a central difference), so it is known one step later: ``hw_prev``,
-    ``v1`` and ``v2`` carry sample ``k - 1`` to step ``k``.
+    of its speeds: a central difference), from the speeds at ``k - 1`` (``v1``), ``k``
+    and ``k + 1`` (the one the step's control sets).
     """
 
     impact_kmh: jax.Array  # |ego speed - cut-in speed| at the first overlap (NaN: none)
@@ -261,8 +261,6 @@ class Measures(NamedTuple):
     kind_now: jax.Array  # the impact type an overlap at the next sample would have: from
     # which gap was already negative at this one (3, corner, before the first sample)
     v1: jax.Array  # the ego's speed at the previous sample (NaN before the first)
-    v2: jax.Array  # ... and at the one before (NaN before the second)
-    hw_prev: jax.Array  # the previous sample's headway (inf: none, or not driven: no TTC)
     min_hw_m: jax.Array  # min headway over driven samples (inf: never one)
     min_thw_s: jax.Array
     max_req_decel_mps2: jax.Array  # max of -ALongReq over driven samples
@@ -273,7 +271,7 @@ class Measures(NamedTuple):
 def _measures0(zero) -> Measures:
     inf, nan = zero + jnp.inf, zero + jnp.nan
     return Measures(impact_kmh=nan, impact_type=jnp.array(0, jnp.int32),
-                    kind_now=jnp.array(3, jnp.int32), v1=nan, v2=nan, hw_prev=inf,
+                    kind_now=jnp.array(3, jnp.int32), v1=nan,
                     min_hw_m=inf, min_thw_s=inf,
                     max_req_decel_mps2=zero, tet_s=zero, tit_s2=zero)
 
@@ -415,20 +413,23 @@ def lane_ttc_s(hw, v_ego, a_ego, v_cut):
     return jnp.where(has, ttc, jnp.inf)
 
 
-def fold_measures(c: CutInCases, m: Measures, o: Obs, v, hit_first, driven) -> Measures:
-    """The measures after sample ``k`` (``o``, the ego's speed ``v``): the first overlap's
-    impact, the driven sample's headway measures, and sample ``k - 1``'s lane TTC."""
+def fold_measures(c: CutInCases, m: Measures, o: Obs, v, v_next, hit_first,
+                  driven) -> Measures:
+    """The measures after sample ``k`` (``o``, the ego's speed ``v`` and the next one,
+    ``v_next``, that the step's control set): the first overlap's impact and the driven
+    sample's headway measures and lane TTC."""
     dt = 1.0 / c.freq_hz
     lat, lon = lat_gap_m(o), lon_gap_m(o)
     kind = jnp.where(lat < 0, 1, jnp.where(lon < 0, 2, 3)).astype(jnp.int32)
-    hw = headway_m(o)
-    # sample k - 1's TTC, now that its next speed (v) is known
-    ttc = lane_ttc_s(m.hw_prev, m.v1, ego_accel_mps2(m.v2, m.v1, v, dt), c.cut_v_mps)
-    exposed = ttc <= TET_TAU_S  # an undriven sample has no headway, so its TTC is inf
+    hw = compute_once(headway_m(o), c.one)  # read by five outputs: computed once
+    # an undriven sample has no headway, so its TTC is inf and it is never exposed
+    ttc = compute_once(lane_ttc_s(jnp.where(driven, hw, jnp.inf), v,
+                                  ego_accel_mps2(m.v1, v, v_next, dt), c.cut_v_mps), c.one)
+    exposed = ttc <= TET_TAU_S
     return Measures(
         impact_kmh=jnp.where(hit_first, jnp.abs(v - c.cut_v_mps) * KMH_PER_MPS, m.impact_kmh),
         impact_type=jnp.where(hit_first, m.kind_now, m.impact_type),
-        kind_now=kind, v1=v, v2=m.v1, hw_prev=jnp.where(driven, hw, jnp.inf),
+        kind_now=kind, v1=v,
         min_hw_m=jnp.where(driven, jnp.fmin(m.min_hw_m, hw), m.min_hw_m),
         min_thw_s=jnp.where(driven, jnp.fmin(m.min_thw_s, time_headway_s(hw, v)), m.min_thw_s),
         max_req_decel_mps2=jnp.where(
@@ -447,6 +448,7 @@ class CutIn(Scenario):
     grids = SPEED_RANGES
     protocols = ("jrc", "full")
     measures_ttc = True
+    measures = True  # fold the crash severity and criticality measures (crash_only: off)
     horizon_steps = HORIZON_SAMPLES
     result_columns = (
         "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
@@ -467,6 +469,9 @@ class CutIn(Scenario):
     # ---- cases ------------------------------------------------------------------------
     def grid_frame(self, grid: str) -> pd.DataFrame:
         return grid_frame(grid)
+
+    def crash_only(self) -> CutIn:
+        return CRASH_ONLY
 
     def case_frame(self, grid: str = "all", cases: pd.DataFrame | None = None) -> pd.DataFrame:
         if cases is not None:
@@ -518,7 +523,7 @@ class CutIn(Scenario):
         return Scene(obs=o, active=active, controlled=active, valid=valid, ends=None,
                      ttc_s=ttc, extra=None)
 
-    def advance(self, c: CutInCases, carry, scene, hit, k, lead, model):
+    def advance(self, c: CutInCases, carry, scene, hit, k, lead, model, v_next):
         w = carry.world
         op = ops.current()
         hit_first = op.and_(hit, op.not_(carry.crash))
@@ -526,8 +531,8 @@ class CutIn(Scenario):
             hit_first, jnp.where(carry.ego_x_m > scene.obs.cut_x_m, 1, 2), w.crash_type,
         )
         # the measures read exact runs only (smooth runs differentiate other outputs)
-        measures = w.m if op.smooth else fold_measures(
-            c, w.m, scene.obs, carry.ego_v_mps, hit_first, scene.controlled)
+        measures = w.m if op.smooth or not self.measures else fold_measures(
+            c, w.m, scene.obs, carry.ego_v_mps, v_next, hit_first, scene.controlled)
         # The next index: the simulated sample, or the ego's plan once the loop has
         # ended (only a model that stops early ever reads the plan).
         main = k >= c.lead_len  # index k + 1 is in the main profile
@@ -591,15 +596,15 @@ class CutIn(Scenario):
             **self._row_measures(c, carry, new, o),
         }
 
-    @staticmethod
-    def _row_measures(c: CutInCases, carry, new, o: Obs) -> dict:
+    def _row_measures(self, c: CutInCases, carry, new, o: Obs) -> dict:
         """The trace's criticality columns at this sample (the lane TTC reads the next
-        speed, which the step has just set)."""
+        speed, which the step has just set, and the previous one: NaN without measures)."""
         hw, v = headway_m(o), carry.ego_v_mps
         a = ego_accel_mps2(carry.world.m.v1, v, new.ego_v_mps, 1.0 / c.freq_hz)
+        ttc = lane_ttc_s(hw, v, a, c.cut_v_mps)
         return {"headway_m": hw, "thw_s": time_headway_s(hw, v),
                 "a_long_req_mps2": a_long_req_mps2(hw, v, c.cut_v_mps),
-                "ttc_lane_s": lane_ttc_s(hw, v, a, c.cut_v_mps)}
+                "ttc_lane_s": ttc if self.measures else jnp.full_like(ttc, jnp.nan)}
 
     def outcome(self, world: World) -> dict:
         m = world.m
@@ -720,4 +725,20 @@ CRASH_TYPES = {0: "none",  # JRC-FSM's crash types, from the cars' centres at th
                2: "type 2 (the ego behind the cut-in car: the ego ran into it)"}
 JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC",
                "pfs": "PFS", "cfs": "CFS"}
+
+
+class CutInCrashOnly(CutIn):
+    """The cut-in scenario without the crash severity and criticality measures: the same
+    crash, crash type, danger score (``min_sep_m``) and minTTC, bit for bit (tested), and
+    the measures' outputs left at their start values (NaN, 0, inf; a trace's lane TTC NaN).
+    For callers that read nothing else (rare events, crash boundaries): the measures are
+    about a third of a baseline's step. Not registered; :meth:`CutIn.crash_only` gives it."""
+
+    measures = False
+
+    def crash_only(self) -> CutIn:
+        return self
+
+
 SCENARIO = CutIn()
+CRASH_ONLY = CutInCrashOnly()

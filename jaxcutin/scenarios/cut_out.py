@@ -160,7 +160,7 @@ class CutOut(_lane.LaneScenario):
         return (scene.extra.front, scene.extra.stopped), jnp.where(
             scene.extra.crash_front, 0, 1).astype(jnp.int32)
 
-    def advance(self, c: CutOutCases, carry, scene, hit, k, lead, model):
+    def advance(self, c: CutOutCases, carry, scene, hit, k, lead, model, v_next):
         w, seen = carry.world, scene.extra
         zero = jnp.zeros_like(c.ego_v_mps)
         plan_next = w.plan_sum + c.ego_v_mps
