@@ -138,7 +138,7 @@ def _jax_cases(x, lead_len, lat_steps, stop_ok):
 def _score_grad(x, lead_len, lat_steps, stop_ok, p, tau, model, static: int, smooth: bool):
     """Every case's danger score and its gradient in ``x`` (relaxed at ``tau``, a traced
     value: one program for every temperature; ``smooth`` False: the exact simulator)."""
-    scn = scenarios.get("cut_in")
+    scn = scenarios.get("cut_in").crash_only()  # as the exact simulator it is priced by
     n = x.shape[0]
     pc = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, x.dtype), (n,)), p)
 

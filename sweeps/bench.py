@@ -72,10 +72,10 @@ def _grid(scen, speed_range: str, name: str, params, dtype):
 
 
 def bench_models(models, dtype: str, runs: int, speed_range: str = "all",
-                 scen: str = "cut_in", params: dict | None = None,
+                 scen="cut_in", params: dict | None = None,
                  unshared: bool = True) -> pd.DataFrame:
     """Steady state of each model's compiled scan; with ``unshared``, the pre-pass
-    models once more with one pre-pass per case."""
+    models once more with one pre-pass per case. ``scen``: a name or a Scenario."""
     rows = []
     for name in models:
         m = jaxcutin.models.get(name)

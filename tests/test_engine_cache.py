@@ -88,3 +88,24 @@ def test_variants_and_plugins(cache):
     assert engine._describe_model(variant) != engine._describe_model(base)
     plugin = dataclasses.replace(base, react=lambda p, s, o, chk: (o.ego_v_mps, s))
     assert not engine._built_in(scenarios.get("cut_in"), plugin)
+
+
+def test_the_crash_only_scenario_has_programs_of_its_own(cache):
+    """Exported once each, the full and the crash-only cut-in programs are read back as
+    themselves: the crash-only one's measures stay NaN, the full one's are values."""
+    frame = scenarios.get("cut_in").case_frame(cases=CASES)
+
+    def both():
+        full = api.prepare("cut_in", "CC_human_driver", frame)[0]()
+        lean = api.prepare("cut_in", "CC_human_driver", frame, measures=False)[0]()
+        return ({k: np.asarray(v) for k, v in full.items()},
+                {k: np.asarray(v) for k, v in lean.items()})
+
+    first = both()
+    assert len(list(cache.glob("*.jaxexport"))) == 2
+    engine._COMPILED.clear()
+    full, lean = both()  # both read back from their files
+    _equal(first[0], full)
+    _equal(first[1], lean)
+    assert np.isnan(lean["tet_s"]).all() and np.isfinite(full["tet_s"]).all()
+    np.testing.assert_array_equal(lean["min_sep_m"], full["min_sep_m"])

@@ -109,8 +109,14 @@ def test_crash_only_scenario_gives_the_same_crashes_and_scores(model):
     assert 20 < int(np.sum(full["crash"])) < 280  # both outcomes present
     for k in ("crash", "crash_type", "min_sep_m", "min_ttc_s", "steps", "first_unsafe_s"):
         np.testing.assert_array_equal(np.asarray(lean[k]), np.asarray(full[k]), err_msg=k)
-    assert np.isnan(np.asarray(lean["impact_speed_kmh"])).all()
-    assert (np.asarray(lean["tet_s"]) == 0).all()
+    for k in cut_in.MEASURES_OUTPUTS:  # not values that could pass for "no exposure"
+        assert np.isnan(np.asarray(lean[k])).all(), k
+    assert np.isfinite(np.asarray(full["tet_s"])).all()
     assert np.isfinite(np.asarray(full["impact_speed_kmh"])).sum() == np.sum(full["crash"])
+    # a trace without the measures: the lane TTC (it reads the carried speed) is NaN
+    _, rows = api.prepare("cut_in", model, frame.iloc[:3], trace=True, measures=False)[0]()
+    assert np.isnan(np.asarray(rows["ttc_lane_s"])).all()
+    _, rows = api.prepare("cut_in", model, frame.iloc[:3], trace=True)[0]()
+    assert np.isfinite(np.asarray(rows["ttc_lane_s"])).any()
     assert cut_in.SCENARIO.crash_only() is cut_in.SCENARIO.crash_only()
     assert cut_in.SCENARIO.crash_only().measures is False and cut_in.SCENARIO.measures

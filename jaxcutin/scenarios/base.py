@@ -25,7 +25,8 @@ Kernel methods (pure, scalars of one case; called inside the jitted scan):
 ``advance(c, carry, scene, hit, k, lead, model, v_next) -> (world, plan)``
     the scenario's state at ``k + 1``; ``plan`` is the ego's ``(x, v)`` where the
     model does not drive it, or None where the model always drives. ``v_next``: the
-    ego's speed at ``k + 1`` as the step's control set it (where the model drives).
+    ego's speed at ``k + 1`` as the step's control set it (where the model drives; the
+    scenario run alone, :func:`~jaxcutin.engine.true_tracks`, passes the held speed).
 ``fold_surrogates(carry, scene, chk, keep) -> (cfs, pfs)``
     how FSM's PFS/CFS of this step enter the outputs.
 ``row(c, carry, new, scene, chk, base) -> dict``

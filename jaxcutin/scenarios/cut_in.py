@@ -361,6 +361,9 @@ def separation_m(o: Obs):
 LANE_WIDTH_M = CUT_Y0_M  # both lanes 3.5 m wide: the cut-in car starts on its lane's centre
 TET_TAU_S = 2.0  # TET/TIT's TTC threshold (CriMe's default, ``time.tau``)
 KMH_PER_MPS = 3.6
+# the per-case outputs of the measures (NaN in crash-only runs; impact_type aside)
+MEASURES_OUTPUTS = ("impact_speed_kmh", "min_thw_s", "min_headway_m", "max_req_decel_mps2",
+                    "tet_s", "tit_s2")
 IMPACT_TYPES = {0: "", 1: "rear-end", 2: "side", 3: "corner"}
 
 
@@ -730,14 +733,19 @@ JRC_COLUMNS = {"crash": "Crash", "crash_type": "Crash type", "min_ttc": "minTTC"
 class CutInCrashOnly(CutIn):
     """The cut-in scenario without the crash severity and criticality measures: the same
     crash, crash type, danger score (``min_sep_m``) and minTTC, bit for bit (tested), and
-    the measures' outputs left at their start values (NaN, 0, inf; a trace's lane TTC NaN).
-    For callers that read nothing else (rare events, crash boundaries): the measures are
-    about a third of a baseline's step. Not registered; :meth:`CutIn.crash_only` gives it."""
+    the measures' outputs NaN (a trace's lane TTC too; ``impact_type`` 0): not for result
+    files. For callers that read nothing else (rare events, crash boundaries, the gradient
+    search): the measures are about a third of a baseline's step. Not registered;
+    :meth:`CutIn.crash_only` gives it."""
 
     measures = False
 
     def crash_only(self) -> CutIn:
         return self
+
+    def outcome(self, world: World) -> dict:
+        nan = jnp.full_like(world.min_sep_m, jnp.nan)
+        return {**super().outcome(world), **dict.fromkeys(MEASURES_OUTPUTS, nan)}
 
 
 SCENARIO = CutIn()
