@@ -611,11 +611,14 @@ class CutIn(Scenario):
 
     def outcome(self, world: World) -> dict:
         m = world.m
-        return {"crash_type": world.crash_type, "min_sep_m": world.min_sep_m,
-                "impact_speed_kmh": m.impact_kmh, "impact_type": m.impact_type,
-                "min_thw_s": m.min_thw_s, "min_headway_m": m.min_hw_m,
-                "max_req_decel_mps2": m.max_req_decel_mps2, "tet_s": m.tet_s,
-                "tit_s2": m.tit_s2}
+        out = {"crash_type": world.crash_type, "min_sep_m": world.min_sep_m,
+               "impact_speed_kmh": m.impact_kmh, "impact_type": m.impact_type,
+               "min_thw_s": m.min_thw_s, "min_headway_m": m.min_hw_m,
+               "max_req_decel_mps2": m.max_req_decel_mps2, "tet_s": m.tet_s,
+               "tit_s2": m.tit_s2}
+        if not self.measures:  # never folded: NaN, not start values that read as results
+            out.update(dict.fromkeys(MEASURES_OUTPUTS, jnp.full_like(world.min_sep_m, jnp.nan)))
+        return out
 
     def trace_frame(self, df: pd.DataFrame) -> pd.DataFrame:
         """Every index the reference's arrays hold (the last sample too, and the plan
@@ -742,10 +745,6 @@ class CutInCrashOnly(CutIn):
 
     def crash_only(self) -> CutIn:
         return self
-
-    def outcome(self, world: World) -> dict:
-        nan = jnp.full_like(world.min_sep_m, jnp.nan)
-        return {**super().outcome(world), **dict.fromkeys(MEASURES_OUTPUTS, nan)}
 
 
 SCENARIO = CutIn()
