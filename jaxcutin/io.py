@@ -80,9 +80,12 @@ def _csv_column(col: pd.Series) -> list[str] | None:
     plain column (pandas then writes the frame itself). Floats: numpy's shortest
     round-trip text, as pandas itself formats them (``astype(str)``), NaN empty. Each
     distinct value is formatted once (results repeat their grid values)."""
-    if not isinstance(col.dtype, np.dtype):  # extension types: pandas' own text
+    if isinstance(col.dtype, pd.StringDtype):  # pandas 3's default for text
+        values = col.to_numpy(dtype=object, na_value=None)
+    elif not isinstance(col.dtype, np.dtype):  # other extension types: pandas' own text
         return None
-    values = col.to_numpy()
+    else:
+        values = col.to_numpy()
     kind = values.dtype.kind
     if not (kind in "iub" or (kind == "f" and values.dtype.itemsize in (4, 8)) or kind == "O"):
         return None
@@ -95,11 +98,14 @@ def _csv_column(col: pd.Series) -> list[str] | None:
         return text[codes].tolist()
     codes, uniques = pd.factorize(values, use_na_sentinel=False)
     uniques = np.asarray(uniques)
-    if kind == "O":
-        if not all(type(v) is str and v and not any(c in v for c in _CSV_SPECIAL)
-                   for v in uniques):
+    if kind == "O":  # plain text; a missing value (None, NaN, NA) is written empty
+        text = uniques.astype(object)
+        missing = pd.isna(text)
+        if not all(type(v) is str and not any(c in v for c in _CSV_SPECIAL)
+                   for v in text[~missing]):
             return None
-        return uniques.astype(object)[codes].tolist()
+        text[missing] = ""
+        return text[codes].tolist()
     return uniques.astype(str).astype(object)[codes].tolist()
 
 
@@ -127,10 +133,34 @@ def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Pat
 
 def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in") -> int:
     """Write every reference-layout file of ``results`` under ``out`` (the scenario's
-    ``jrc_frames``); return how many."""
+    ``jrc_parts``, or ``jrc_frames`` where a plugin defines only those); return how many.
+    Each results column is formatted once for all its files (a sweep writes 140), its
+    fields as :func:`csv_text` writes them; a file with a column the fast writer leaves
+    to pandas is written by pandas."""
+    scn = scenarios.get(scenario)
+    if type(scn).jrc_parts is scenarios.Scenario.jrc_parts:
+        n = 0
+        for rel, frame in scn.jrc_frames(results):
+            write_csv_atomic(frame, out / rel)
+            n += 1
+        return n
+    fields: dict[str, np.ndarray | None] = {}
     n = 0
-    for rel, frame in scenarios.get(scenario).jrc_frames(results):
-        write_csv_atomic(frame, out / rel)
+    for rel, rows, cols in scn.jrc_parts(results):
+        for c in cols.values():
+            if c not in fields:
+                text = _csv_column(results[c])
+                fields[c] = None if text is None else np.array(text, dtype=object)
+        header = list(cols)
+        if len(header) < 2 or any(fields[c] is None for c in cols.values()) or any(
+                not h or any(ch in h for ch in _CSV_SPECIAL) for h in header):
+            frame = results.iloc[rows][list(cols.values())]
+            frame.columns = header
+            write_csv_atomic(frame, out / rel)
+        else:
+            body = zip(*(fields[c][rows].tolist() for c in cols.values()), strict=True)
+            text = "\n".join([",".join(header), *map(",".join, body)]) + "\n"
+            replace_atomic(out / rel, lambda f, text=text: f.write(text), mode="w")
         n += 1
     return n
 

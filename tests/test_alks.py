@@ -145,7 +145,7 @@ def test_speed_reaches_the_target_at_the_rate(traced):
     "FSM,CC_human_driver",  # FSM reads the sign of the lateral speed
     pytest.param("all", marks=pytest.mark.slow),  # the DBN's compile alone is a minute
 ])
-def test_left_and_right_give_the_same_outcomes(variation, models):
+def test_left_and_right_give_the_same_outcomes(variation, models, tmp_path):
     rng = np.random.default_rng(4)
     pick = variation.cases.iloc[rng.choice(len(variation.cases), 48, replace=False)]
     left = pick.assign(**{A.LANE: 1})
@@ -158,6 +158,9 @@ def test_left_and_right_give_the_same_outcomes(variation, models):
         a, b = g.iloc[:48][cols].reset_index(drop=True), g.iloc[48:][cols].reset_index(drop=True)
         pd.testing.assert_frame_equal(a, b, obj=model)
     assert res["crash"].any() and not res["crash"].all()  # a sample that tells outcomes apart
+    from test_io import assert_layout_is_pandas
+
+    assert_layout_is_pandas(res, "alks_cut_in", tmp_path)
     # a case's outcome does not depend on its row or batch: five of them alone
     alone = jaxcutin.sweep("alks_cut_in", cases=right.iloc[:5], models=models, protocol="full")
     for model, g in alone.groupby("model"):

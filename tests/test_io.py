@@ -29,10 +29,14 @@ def _frames():
     # pandas' own ways: quoting, missing strings, one column, odd names, other dtypes
     yield pd.DataFrame({"a": ["x,y", 'q"'], "b": [1, 2]})
     yield pd.DataFrame({"a": ["x", None], "b": [1, 2]})
+    yield pd.DataFrame({"a": ["x", np.nan, None, pd.NA], "b": [1, 2, 3, 4]})
     yield pd.DataFrame({"a": ["", "y"], "b": [1, 2]})
+    yield pd.DataFrame({"a": ["", ""], "b": ["", None]})
+    yield pd.DataFrame({"a": ["", "y"], "b": [1, 2]}, dtype="str")
     yield pd.DataFrame({"only": [np.nan, 1.0]})
     yield pd.DataFrame({"a,b": [1], "c": [2]})
     yield pd.DataFrame({"a": pd.array([1, None], dtype="Int64"), "b": [0.5, 1.0]})
+    yield pd.DataFrame({"s": pd.array(["x", "y,z", None], dtype="string"), "b": [1, 2, 3]})
     yield pd.DataFrame({"t": pd.to_datetime(["2026-12-16", "2026-12-17"]), "b": [1, 2]})
 
 
@@ -41,8 +45,56 @@ def test_csv_text_is_pandas_to_csv(df):
     assert io.csv_text(df) == df.to_csv(index=False, lineterminator="\n")
 
 
+def test_text_columns_take_the_fast_path():
+    """pandas 3 reads and builds text as its ``str`` extension type; such columns are
+    written by the fast path (a results file falling back to pandas cost 5 s a sweep)."""
+    for dtype in (object, "str", pd.StringDtype()):
+        col = pd.Series(["FSM", "RSS", "FSM"], dtype=dtype)
+        assert io._csv_column(col) == ["FSM", "RSS", "FSM"]
+    df = pd.DataFrame({"m": pd.Series(["a", "b"], dtype="str"), "x": [1.0, 2.0]})
+    assert io.csv_text(df) == df.to_csv(index=False, lineterminator="\n")
+    # missing text is written empty, as pandas does; text needing quotes is left to it
+    for dtype in (object, "str", "string"):
+        df = pd.DataFrame({"m": pd.Series(["a", None, "b"], dtype=dtype), "x": [1, 2, 3]})
+        assert io._csv_column(df["m"]) == ["a", "", "b"]
+        assert io.csv_text(df) == df.to_csv(index=False, lineterminator="\n")
+    assert io._csv_column(pd.Series([np.nan, "a"], dtype=object)) == ["", "a"]
+    assert io._csv_column(pd.Series(["", "a"], dtype="str")) == ["", "a"]  # impact_type
+    assert io._csv_column(pd.Series(["a,b", "c"], dtype="str")) is None
+
+
 def test_write_csv_atomic_writes_it(tmp_path):
     df = next(_frames())
     path = io.write_csv_atomic(df, tmp_path / "x.csv")
     assert path.read_bytes() == df.to_csv(index=False).encode()
     assert path.stat().st_mode & 0o777 == 0o666 & ~io._umask()
+
+
+def assert_layout_is_pandas(results, scenario, tmp_path):
+    """Every reference-layout file ``write_jrc_layout`` writes is the scenario's frame as
+    pandas writes it (the columns formatted once for all files, not per file)."""
+    from jaxcutin import scenarios
+
+    n = io.write_jrc_layout(results, tmp_path, scenario)
+    frames = list(scenarios.get(scenario).jrc_frames(results))
+    assert n == len(frames) > 0
+    for rel, frame in frames:
+        assert (tmp_path / rel).read_text() == frame.to_csv(index=False, lineterminator="\n"), rel
+    assert len(list(tmp_path.rglob("*.csv"))) == n
+
+
+def test_jrc_layout_is_pandas_for_odd_results(tmp_path):
+    """A results frame with a shuffled, gapped index and text that pandas must quote."""
+    rng = np.random.default_rng(5)
+    n = 60
+    res = pd.DataFrame({
+        "model": rng.choice(["FSM", "RSS"], n), "speed_range": rng.choice(["low", "high"], n),
+        "ego_kmh": rng.choice([60, 90], n), "cut_in_kmh": 10, "long_dist": rng.random(n),
+        "lat_vel": rng.choice([0.1, 0.30000000000000004, 1.7], n), "crash": rng.random(n) < .5,
+        "crash_type": rng.integers(0, 3, n), "min_ttc": np.where(rng.random(n) < .2, np.nan,
+                                                                 rng.random(n) * 5),
+        "pfs": rng.random(n), "cfs": rng.random(n)}, index=rng.permutation(3 * n)[:n])
+    assert_layout_is_pandas(res, "cut_in", tmp_path / "a")
+    res["min_ttc"] = res["min_ttc"].astype(object)
+    res.loc[res.index[0], "min_ttc"] = "a,b"  # this column now leaves its files to pandas
+    assert_layout_is_pandas(res, "cut_in", tmp_path / "b")

@@ -32,6 +32,12 @@ def test_grid_sizes():
     assert cut_out["lateral_velocities"].iloc[1] == -0.30000000000000004
 
 
+def test_jrc_layout_is_pandas(scenario_results, tmp_path):
+    from test_io import assert_layout_is_pandas
+
+    assert_layout_is_pandas(scenario_results[1], scenario_results[0], tmp_path)
+
+
 def test_equal_to_reference_subsets(scenario_results):
     scenario, ours = scenario_results
     ref = pd.read_csv(DATA / FIXTURE[scenario]).rename(columns=str.lower)

@@ -85,6 +85,9 @@ def test_jrc_layout_files_read_like_the_reference(grid_results, tmp_path):
     assert rss[4].startswith("1,0.30000000000000004,")
     back = pd.read_csv(f)
     assert len(back) == 1080 and back["Crash"].dtype == bool
+    from test_io import assert_layout_is_pandas
+
+    assert_layout_is_pandas(grid_results, "cut_in", tmp_path / "all")
 
 
 @pytest.mark.parametrize("model", BASELINES)

@@ -100,12 +100,14 @@ class LaneScenario(Scenario):
         out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
         return out
 
-    def jrc_frames(self, results: pd.DataFrame):
+    def jrc_parts(self, results: pd.DataFrame):
         """``{scenario}/{model}_{scenario}.csv`` per model, with JRC-FSM's columns."""
-        for model, g in results.groupby("model", sort=False):
+        source = {JRC_NAMES.get(c, c): c for c in results.columns}
+        for model, rows in results.groupby("model", sort=False).indices.items():
             fuzzy = model_registry.get(model).writes_fuzzy
             cols = [c for c in self.jrc_columns if fuzzy or c not in ("PFS", "CFS")]
-            yield Path(self.name) / f"{model}_{self.name}.csv", g.rename(columns=JRC_NAMES)[cols]
+            yield (Path(self.name) / f"{model}_{self.name}.csv", rows,
+                   {c: source[c] for c in cols})
 
     def describe(self, model, outcome) -> list[str]:
         lines = [f"initial gap (the model's own): {outcome['initial_distance']:.2f} m",

@@ -481,11 +481,11 @@ class AlksCutIn(Scenario):
         out["crash_pct"] = 100.0 * out["crashes"] / out["cases"]
         return out
 
-    def jrc_frames(self, results: pd.DataFrame):
+    def jrc_parts(self, results: pd.DataFrame):
         """``alks_cut_in/{model}_alks_cut_in.csv``: the case columns and the outcomes."""
         cols = [*CASE_COLUMNS, "crash", "crash_type", "first_unsafe_s", "trigger_gap_m"]
-        for model, g in results.groupby("model", sort=False):
-            yield Path("alks_cut_in") / f"{model}_alks_cut_in.csv", g[cols]
+        for model, rows in results.groupby("model", sort=False).indices.items():
+            yield Path("alks_cut_in") / f"{model}_alks_cut_in.csv", rows, {c: c for c in cols}
 
     def case_line(self, model: str, values: Mapping) -> str:
         return f"model {model}, alks_cut_in: " + ", ".join(f"{k} {v}" for k, v in values.items())

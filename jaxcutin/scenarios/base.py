@@ -234,8 +234,20 @@ class Scenario:
     def summary(self, results: pd.DataFrame) -> pd.DataFrame:
         raise NotImplementedError
 
-    def jrc_frames(self, results: pd.DataFrame) -> Iterator[tuple[Path, pd.DataFrame]]:
+    def jrc_parts(self, results: pd.DataFrame) -> Iterator[tuple[Path, np.ndarray, dict]]:
+        """The reference-layout files as ``(relative path, rows, {header: column})``:
+        ``rows`` positions in ``results``, the header JRC-FSM's, each naming the results
+        column it holds (:func:`jaxcutin.io.write_jrc_layout` formats a column once for
+        all its files). A scenario defines this or :meth:`jrc_frames`."""
         raise NotImplementedError
+
+    def jrc_frames(self, results: pd.DataFrame) -> Iterator[tuple[Path, pd.DataFrame]]:
+        """The reference-layout files as ``(relative path, frame)``; by default built from
+        :meth:`jrc_parts`."""
+        for rel, rows, cols in self.jrc_parts(results):
+            frame = results.iloc[rows][list(cols.values())]
+            frame.columns = list(cols)
+            yield rel, frame
 
     def map_data(self, results: pd.DataFrame) -> dict[tuple, pd.DataFrame]:
         """The crash maps' matrices: ``{panel key: rows x columns of crash %}``."""

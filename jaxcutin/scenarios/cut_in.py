@@ -675,18 +675,19 @@ class CutIn(Scenario):
             out = out.merge(impact, on=keys, how="left")
         return out
 
-    def jrc_frames(self, results: pd.DataFrame):
+    def jrc_parts(self, results: pd.DataFrame):
         """``cut_in_{low,high}_speed/{model}_{ego}_{cut}.csv`` with the reference's header
         ``long_dist,lat_vel,Crash,Crash type,minTTC`` (``,PFS,CFS`` for models that
         write them, FSM)."""
-        grid = results[results["speed_range"].isin(self.grids)]
+        on_grid = np.flatnonzero(results["speed_range"].isin(self.grids).to_numpy())
         keys = ["model", "speed_range", "ego_kmh", "cut_in_kmh"]
-        for (model, rng, ego, cut), g in grid.groupby(keys, sort=False):
+        groups = results.iloc[on_grid][keys].groupby(keys, sort=False).indices
+        for (model, rng, ego, cut), rows in groups.items():
             cols = ["long_dist", "lat_vel", "crash", "crash_type", "min_ttc"]
             if model_registry.get(model).writes_fuzzy:
                 cols += ["pfs", "cfs"]
-            frame = g[cols].rename(columns=JRC_COLUMNS)
-            yield Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv", frame
+            yield (Path(f"cut_in_{rng}_speed") / f"{model}_{int(ego)}_{int(cut)}.csv",
+                   on_grid[rows], {JRC_COLUMNS.get(c, c): c for c in cols})
 
     def map_data(self, results: pd.DataFrame) -> dict[tuple, pd.DataFrame]:
         rows, cols = self.map_axes
