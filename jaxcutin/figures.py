@@ -7,6 +7,8 @@ are the crash cases), and a drawing function that writes the PNG atomically.
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -399,19 +401,82 @@ def crash_severity(results: pd.DataFrame, path: Path, protocol: str = "jrc") -> 
     return _save(fig, path)
 
 
-def draw_all(runs, out: Path) -> dict:
-    """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts)."""
+def warm_up() -> None:
+    """Import what drawing needs (a figure worker, while the sweeps run)."""
+    _plt()
+
+
+def start_worker():
+    """A second process for :func:`draw_all` (spawned: never a fork of a process running
+    JAX), started early so that its imports overlap the sweeps; None on one core."""
+    if (os.cpu_count() or 1) < 2:
+        return None
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main is not None and not os.path.exists(main):  # `python - < script`: spawn cannot
+        return None
+    import concurrent.futures
+    import multiprocessing
+
+    pool = concurrent.futures.ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("spawn"))
+    pool.submit(warm_up)
+    return pool
+
+
+def _with_rc(rc: dict, fn, *args):
+    import matplotlib
+
+    with matplotlib.rc_context(rc):
+        return fn(*args)
+
+
+def run_jobs(jobs: dict, worker, remote) -> dict:
+    """``{name: fn(*args)}`` for ``jobs = {name: (fn, *args)}``, those named in ``remote``
+    on ``worker`` (None: all here) while this process runs the rest; a job that fails
+    there is run here."""
+    there = {}
+    for n in remote if worker is not None else ():
+        try:
+            there[n] = worker.submit(*jobs[n])
+        except Exception:  # a broken pool: run here
+            break
+    done = {name: job[0](*job[1:]) for name, job in jobs.items() if name not in there}
+    for name, future in there.items():
+        try:
+            done[name] = future.result()
+        except Exception:  # run here instead: the same result
+            done[name] = jobs[name][0](*jobs[name][1:])
+    return {name: done[name] for name in jobs}
+
+
+def draw_all(runs, out: Path, worker=None) -> dict:
+    """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts).
+
+    With ``worker`` (:func:`start_worker`) the two most costly figures are drawn there
+    while this process draws the rest (matplotlib is single-threaded: about 22 s of
+    drawing on a 2-core machine becomes about 14). The PNGs are the same either way;
+    a figure the worker cannot draw (a model registered in this process only) is
+    drawn here."""
     jrc = runs.results["jrc"]
-    figs = {
-        "ttc_maps": ttc_maps(jrc, out / "fig_ttc_maps_110_10.png", *paper.TTC_MAP_PAIR),
-        "all_crashes": crash_points(jrc, out / "fig_crashes_90_10.png", *paper.ALL_CRASHES_PAIR),
-        "speed_profiles": speed_profiles(runs.speed_profiles, runs.speed_case,
-                                         out / "fig_speed_dbn_vs_cc_70_10.png"),
-        "profiles": profiles(runs.profiles, out / "fig_profiles_90_10.png", paper.PROFILE_CASE),
-        "p_le": p_le(runs.profiles, out / "fig_p_le_90_10.png", paper.PROFILE_CASE),
-        "crash_by_speed": crash_by_speed(runs.results, out / "fig_crash_by_ego_speed.png"),
-        "crash_severity": crash_severity(jrc, out / "fig_crash_severity.png"),
+    jobs = {  # the worker's first: the costliest two
+        "ttc_maps": (ttc_maps, jrc, out / "fig_ttc_maps_110_10.png", *paper.TTC_MAP_PAIR),
+        "all_crashes": (crash_points, jrc, out / "fig_crashes_90_10.png",
+                        *paper.ALL_CRASHES_PAIR),
+        "speed_profiles": (speed_profiles, runs.speed_profiles, runs.speed_case,
+                           out / "fig_speed_dbn_vs_cc_70_10.png"),
+        "profiles": (profiles, runs.profiles, out / "fig_profiles_90_10.png",
+                     paper.PROFILE_CASE),
+        "p_le": (p_le, runs.profiles, out / "fig_p_le_90_10.png", paper.PROFILE_CASE),
+        "crash_by_speed": (crash_by_speed, runs.results, out / "fig_crash_by_ego_speed.png"),
+        "crash_severity": (crash_severity, jrc, out / "fig_crash_severity.png"),
+        "dbn_vs_cc": (dbn_vs_cc, runs.results, out / "fig_dbn_vs_cc_70_10.png",
+                      *paper.DBN_VS_CC_PAIR),
     }
-    figs["dbn_vs_cc"], figs["dbn_vs_cc_counts"] = dbn_vs_cc(
-        runs.results, out / "fig_dbn_vs_cc_70_10.png", *paper.DBN_VS_CC_PAIR)
+    remote = ("ttc_maps", "all_crashes")
+    if worker is not None:  # the worker draws with this process's matplotlib settings
+        rc = dict(_plt().rcParams)
+        jobs.update({n: (_with_rc, rc, *jobs[n]) for n in remote})
+    drawn = run_jobs(jobs, worker, remote)
+    figs = {name: drawn[name] for name in jobs}
+    figs["dbn_vs_cc"], figs["dbn_vs_cc_counts"] = drawn["dbn_vs_cc"]
     return figs

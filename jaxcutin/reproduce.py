@@ -321,6 +321,17 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
 
     out = check_out(out, force)
     t0 = time.perf_counter()
+    worker = figures.start_worker()
+    try:
+        return _reproduce(out, t0, worker, progress)
+    finally:
+        if worker is not None:
+            worker.shutdown(cancel_futures=True)
+
+
+def _reproduce(out: Path, t0: float, worker, progress) -> Path:
+    from . import figures
+
     runs = run_all(progress)
     progress(f"sweeps and traces done in {time.perf_counter() - t0:.1f} s; writing tables")
     tabs = tables(runs)
@@ -332,7 +343,7 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
     for protocol, res in runs.results.items():
         io.write_csv_atomic(api.summary(res), out / f"summary_{protocol}.csv")
     progress("drawing figures")
-    figs = figures.draw_all(runs, out)
+    figs = figures.draw_all(runs, out, worker)
     path = write_report(out, runs, tabs, figs)
     progress(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
     return path

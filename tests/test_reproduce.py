@@ -157,3 +157,36 @@ def test_crash_severity_table_and_figure_are_the_sweep(reproduced, swept):
     md = reproduce.markdown(reproduce.readable("crash_severity", table, "jrc")[0][1])
     page = Path(__file__).resolve().parents[1] / "docs" / "severity" / "severity_jrc.md"
     assert page.read_text() == md
+
+
+def test_figure_jobs_fall_back_to_this_process():
+    """A figure the worker cannot draw (say, a plugin model registered in this process
+    only) is drawn here; the others come back from the worker."""
+    from concurrent.futures import Future
+
+    class Worker:
+        def submit(self, fn, *args):
+            f = Future()
+            if args[0] == "fails":
+                f.set_exception(KeyError("model not registered there"))
+            else:
+                f.set_result(("there", fn(*args)))
+            return f
+
+    jobs = {"a": (str.upper, "fails"), "b": (str.upper, "ok"), "c": (str.lower, "HERE")}
+    assert figures.run_jobs(jobs, Worker(), ("a", "b")) == {
+        "a": "FAILS", "b": ("there", "OK"), "c": "here"}
+    assert figures.run_jobs(jobs, None, ("a", "b")) == {"a": "FAILS", "b": "OK", "c": "here"}
+
+
+def test_worker_draws_the_same_png(swept, tmp_path):
+    """reproduce draws the minTTC maps in a second process: byte for byte the PNG this
+    process draws from the same sweep."""
+    worker = figures.start_worker()
+    try:
+        there = worker.submit(figures.ttc_maps, swept["jrc"], tmp_path / "there.png",
+                              *paper.TTC_MAP_PAIR).result()
+    finally:
+        worker.shutdown()
+    here = figures.ttc_maps(swept["jrc"], tmp_path / "here.png", *paper.TTC_MAP_PAIR)
+    assert there.read_bytes() == here.read_bytes()
