@@ -777,9 +777,6 @@ def _load_exported(path):
 
 
 def _export(static, leaves, in_tree, path):
-    import os
-    import tempfile
-
     from jax import export
 
     def flat(*xs):
@@ -788,27 +785,98 @@ def _export(static, leaves, in_tree, path):
     exp = export.export(jax.jit(flat))(
         *[jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves])
     with contextlib.suppress(OSError):  # a read-only cache: the program still runs
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")  # then renamed: whole
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(exp.serialize())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        _write_whole(path, exp.serialize())
     return exp
 
 
+# The compiled program itself is kept beside its export (``.xla``, keyed also by this
+# host's CPU): read back, it skips the lowering and JAX's cache lookup as well (about
+# half a second a model). It is written only from a program compiled in this process:
+# one JAX read from its own cache cannot be serialised whole (it fails when run).
+
+_CACHE_HITS = [0]
+
+
+def _count_cache_hits(event: str, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _CACHE_HITS[0] += 1
+
+
+@functools.cache
+def _listen_for_cache_hits() -> None:
+    jax.monitoring.register_event_listener(_count_cache_hits)
+
+
+@functools.cache
+def _host() -> str:
+    """The CPU an XLA:CPU program is built for: its model and feature flags."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = [ln for ln in f if ln.startswith(("model name", "flags", "Features"))]
+    except OSError:
+        import platform
+
+        lines = [platform.machine(), platform.processor()]
+    dev = jax.devices()[0]
+    return repr((sorted(set(lines)), dev.platform, dev.device_kind,
+                 dev.client.platform_version))
+
+
+def _executable_path(path):
+    return path.with_name(f"{path.stem}-{hashlib.sha256(_host().encode()).hexdigest()[:16]}.xla")
+
+
+def _load_executable(path):
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception:  # missing, damaged or foreign: compiled anew (a damaged file removed)
+        with contextlib.suppress(OSError):
+            if path.exists():
+                path.unlink()
+        return None
+
+
+def _save_executable(path, compiled) -> None:
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    try:
+        data = pickle.dumps(serialize_executable.serialize(compiled))
+    except Exception:  # a program that cannot be serialised: not kept
+        return
+    with contextlib.suppress(OSError):
+        _write_whole(path, data)
+
+
+def _write_whole(path, data: bytes) -> None:
+    from .io import replace_atomic  # a temporary file, then renamed: whole
+
+    replace_atomic(path, lambda f: f.write(data), mode="wb")
+
+
 def _compile(static, args):
-    """The compiled :func:`_run` of ``args = (params, cases, shared, q)``: from its
-    exported trace where one is cached, else traced (and exported, where it can be)."""
+    """The compiled :func:`_run` of ``args = (params, cases, shared, q)``: the kept
+    executable where there is one, else from its exported trace where one is cached, else
+    traced (and exported and kept, where it can be)."""
     leaves, in_tree = jax.tree.flatten(args)
     path = _export_path(static, leaves, in_tree)
     if path is None:
         return _run.lower(*static, *args).compile()
-    exp = _load_exported(path) or _export(static, leaves, in_tree, path)
-    compiled = jax.jit(exp.call).lower(*leaves).compile()
+    exe = _executable_path(path)
+    compiled = _load_executable(exe)
+    if compiled is None:
+        exp = _load_exported(path) or _export(static, leaves, in_tree, path)
+        _listen_for_cache_hits()
+        hits = _CACHE_HITS[0]
+        compiled = jax.jit(exp.call).lower(*leaves).compile()
+        if _CACHE_HITS[0] == hits:  # compiled here, not read from JAX's cache
+            _save_executable(exe, compiled)
     return lambda *a: compiled(*jax.tree.leaves(a))
 
 

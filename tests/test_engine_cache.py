@@ -68,6 +68,8 @@ def test_a_damaged_export_is_traced_anew_and_rewritten(cache):
     (path,) = cache.glob("*.jaxexport")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
+    for exe in cache.glob("*.xla"):  # the kept executable would be read first
+        exe.unlink()
     engine._COMPILED.clear()
     _equal(good, _run())
     assert len(path.read_bytes()) > len(data) // 2
@@ -109,3 +111,48 @@ def test_the_crash_only_scenario_has_programs_of_its_own(cache):
     _equal(first[1], lean)
     assert np.isnan(lean["tet_s"]).all() and np.isfinite(full["tet_s"]).all()
     np.testing.assert_array_equal(lean["min_sep_m"], full["min_sep_m"])
+
+
+def _fail(*a):
+    raise AssertionError("lowered again although its executable is kept")
+
+
+@pytest.mark.parametrize("model", ["CC_human_driver", pytest.param("DBN", marks=pytest.mark.slow)])
+def test_the_kept_executable_gives_the_traced_ones_outputs(cache, monkeypatch, model):
+    """A program compiled in this process is kept (``.xla``) and read back by the next
+    one without its export or JAX's cache: the same outputs, bit for bit."""
+    _config.configure_cache(enabled=False)
+    traced = _run(model)
+    engine._COMPILED.clear()
+    _config.configure_cache()
+    first = _run(model)  # traced, exported, compiled (JAX's cache is empty): kept
+    (exe,) = cache.glob("*.xla")
+    assert exe.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "_load_exported", _fail)
+    monkeypatch.setattr(engine, "_export", _fail)
+    again = _run(model)
+    _equal(traced, first)
+    _equal(traced, again)
+
+
+def test_a_damaged_executable_is_removed_and_one_from_jaxs_cache_not_kept(cache):
+    """A damaged ``.xla`` is compiled anew; a program JAX read from its own cache cannot be
+    serialised whole, so none is kept from it (the next process reads the export)."""
+    good = _run()
+    (exe,) = cache.glob("*.xla")
+    exe.write_bytes(exe.read_bytes()[:1000])
+    engine._COMPILED.clear()
+    _equal(good, _run())  # JAX's cache now holds the program: read from there
+    assert not exe.exists()
+    engine._COMPILED.clear()
+    _equal(good, _run())
+    assert not list(cache.glob("*.xla"))
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
