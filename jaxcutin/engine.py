@@ -855,7 +855,7 @@ def _save_executable(path, compiled) -> None:
 
 
 def _write_whole(path, data: bytes) -> None:
-    from .io import replace_atomic  # a temporary file, then renamed: whole
+    from ._atomic import replace_atomic  # a temporary file, then renamed: whole
 
     replace_atomic(path, lambda f: f.write(data), mode="wb")
 

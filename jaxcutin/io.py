@@ -17,6 +17,8 @@ import numpy as np
 import pandas as pd
 
 from . import scenarios
+from ._atomic import replace_atomic
+from ._atomic import umask as _umask  # noqa: F401  (the tests read it here)
 
 
 def check_out_dir(path: str | os.PathLike) -> Path:
@@ -43,33 +45,6 @@ def check_out_file(path: str | os.PathLike) -> Path:
         raise ValueError(f"--out {str(p)!r}: the folder {str(folder)!r} does not exist")
     check_out_dir(folder)
     return p
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
-    """Call ``write(file)`` on a temporary file beside ``path``, then rename it to ``path``.
-
-    The file gets the permissions ``open()`` would give it (``0o666`` less the umask),
-    not the temporary file's private ``0o600``.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, mode, **({"newline": ""} if "b" not in mode else {})) as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 _CSV_SPECIAL = (",", '"', "\n", "\r")

@@ -203,11 +203,14 @@ _FROM_TREE = ("import runpy, sys; sys.meta_path = [f for f in sys.meta_path "
               "runpy.run_module('jaxcutin', run_name='__main__')")
 
 
+BASELINE_PYTHON = [sys.executable]  # --baseline-python: the baseline's own environment
+
+
 def _jaxcutin(tree: str | None) -> list[str]:
     """The command line that runs ``jaxcutin`` from ``tree`` (None: this checkout)."""
     if tree is None:
         return [sys.executable, "-m", "jaxcutin"]
-    return [sys.executable, "-c", _FROM_TREE.format(tree=str(Path(tree).resolve()))]
+    return [BASELINE_PYTHON[0], "-c", _FROM_TREE.format(tree=str(Path(tree).resolve()))]
 
 
 def _run_command(args: list[str], env: dict, tree: str | None = None,
@@ -355,10 +358,11 @@ def commands_markdown(cmds: dict, baseline: str | None = None) -> str:
 def _pytest_prefix(tree: str | None) -> list[str]:
     """The fast tier's command line in ``tree`` (None: this checkout)."""
     run = "import sys, pytest; sys.exit(pytest.main(sys.argv[1:]))"
-    if tree is not None:
-        run = ("import sys; sys.meta_path = [f for f in sys.meta_path if 'editable' not in "
-               f"repr(f).lower()]; sys.path.insert(0, {str(Path(tree).resolve())!r}); " + run)
-    return [sys.executable, "-c", run]
+    if tree is None:
+        return [sys.executable, "-c", run]
+    run = ("import sys; sys.meta_path = [f for f in sys.meta_path if 'editable' not in "
+           f"repr(f).lower()]; sys.path.insert(0, {str(Path(tree).resolve())!r}); " + run)
+    return [BASELINE_PYTHON[0], "-c", run]
 
 
 def whole_commands(a) -> dict:
@@ -413,6 +417,9 @@ def main() -> None:
     ap.add_argument("--dbn-params", help="JSON file of DBN parameters (e.g. slices 15)")
     ap.add_argument("--commands", action="store_true",
                     help="whole commands only: sweep, reproduce (and --montecarlo, --tests)")
+    ap.add_argument("--baseline-python", metavar="PYTHON",
+                    help="with --baseline: the interpreter of the baseline's own environment "
+                         "(its dependencies' versions; default: this one)")
     ap.add_argument("--baseline", metavar="DIR",
                     help="with --commands: the same beside a checkout of the baseline, e.g. "
                          "`git worktree add --detach ../base main`")
@@ -425,6 +432,8 @@ def main() -> None:
     a = ap.parse_args()
     if a.runs < 1:
         ap.error("--runs must be >= 1")
+    if a.baseline_python:
+        BASELINE_PYTHON[0] = a.baseline_python
     if a.baseline and not (Path(a.baseline) / "jaxcutin" / "__init__.py").is_file():
         ap.error(f"--baseline {a.baseline!r}: no jaxcutin package in that folder")
     if a.montecarlo < 0:
