@@ -759,7 +759,8 @@ def _export_path(static, leaves, in_tree):
         return None
     import jaxlib
 
-    desc = repr((EXPORT_FORMAT, _code_hash(), jaxlib.__version__, jax.default_backend(),
+    desc = repr((EXPORT_FORMAT, _code_hash(), jax.__version__, jaxlib.__version__,
+                 jax.default_backend(),
                  os.environ.get("XLA_FLAGS", ""), jax.config.jax_enable_x64, scn.name,
                  type(scn).__qualname__, _describe_model(model), scn_static, trace, str(in_tree),
                  [(np.shape(x), x.dtype.name) for x in leaves]))
@@ -860,6 +861,28 @@ def _write_whole(path, data: bytes) -> None:
     replace_atomic(path, lambda f: f.write(data), mode="wb")
 
 
+class _Kept:
+    """An executable read back from its ``.xla``: its first run is waited for, and if it
+    fails (a file that loads but cannot run, such as one serialised from a program JAX read
+    from its own cache) the file is removed and the program rebuilt from its export."""
+
+    def __init__(self, compiled, path, rebuild):
+        self.compiled, self.path, self.rebuild, self.checked = compiled, path, rebuild, False
+
+    def __call__(self, *leaves):
+        if self.checked:
+            return self.compiled(*leaves)
+        try:
+            out = jax.block_until_ready(self.compiled(*leaves))
+        except jax.errors.JaxRuntimeError:
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            self.compiled = self.rebuild()
+            out = self.compiled(*leaves)
+        self.checked = True
+        return out
+
+
 def _compile(static, args):
     """The compiled :func:`_run` of ``args = (params, cases, shared, q)``: the kept
     executable where there is one, else from its exported trace where one is cached, else
@@ -869,14 +892,21 @@ def _compile(static, args):
     if path is None:
         return _run.lower(*static, *args).compile()
     exe = _executable_path(path)
-    compiled = _load_executable(exe)
-    if compiled is None:
+
+    def from_export(keep: bool):
         exp = _load_exported(path) or _export(static, leaves, in_tree, path)
         _listen_for_cache_hits()
         hits = _CACHE_HITS[0]
         compiled = jax.jit(exp.call).lower(*leaves).compile()
-        if _CACHE_HITS[0] == hits:  # compiled here, not read from JAX's cache
+        if keep and _CACHE_HITS[0] == hits:  # compiled here, not read from JAX's cache
             _save_executable(exe, compiled)
+        return compiled
+
+    compiled = _load_executable(exe)
+    if compiled is not None:
+        compiled = _Kept(compiled, exe, lambda: from_export(keep=False))
+    else:
+        compiled = from_export(keep=True)
     return lambda *a: compiled(*jax.tree.leaves(a))
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -409,7 +410,8 @@ def warm_up() -> None:
 def start_worker():
     """A second process for :func:`draw_all` (spawned: never a fork of a process running
     JAX), started early so that its imports overlap the sweeps; None on one core."""
-    if (os.cpu_count() or 1) < 2:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if (cores or 1) < 2:
         return None
     main = getattr(sys.modules.get("__main__"), "__file__", None)
     if main is not None and not os.path.exists(main):  # `python - < script`: spawn cannot
@@ -430,6 +432,9 @@ def _with_rc(rc: dict, fn, *args):
         return fn(*args)
 
 
+WORKER_TIMEOUT_S = 600  # a job the second process has not finished by then is run here
+
+
 def run_jobs(jobs: dict, worker, remote) -> dict:
     """``{name: fn(*args)}`` for ``jobs = {name: (fn, *args)}``, those named in ``remote``
     on ``worker`` (None: all here) while this process runs the rest; a job that fails
@@ -443,8 +448,10 @@ def run_jobs(jobs: dict, worker, remote) -> dict:
     done = {name: job[0](*job[1:]) for name, job in jobs.items() if name not in there}
     for name, future in there.items():
         try:
-            done[name] = future.result()
-        except Exception:  # run here instead: the same result
+            done[name] = future.result(timeout=WORKER_TIMEOUT_S)
+        except Exception as e:  # run here instead: the same result
+            warnings.warn(f"figure {name!r} is drawn here, the second process failed: "
+                          f"{type(e).__name__}: {e}", RuntimeWarning, stacklevel=2)
             done[name] = jobs[name][0](*jobs[name][1:])
     return {name: done[name] for name in jobs}
 
@@ -454,7 +461,8 @@ def draw_all(runs, out: Path, worker=None) -> dict:
 
     With ``worker`` (:func:`start_worker`) the two most costly figures are drawn there
     while this process draws the rest (matplotlib is single-threaded: about 22 s of
-    drawing on a 2-core machine becomes about 14). The PNGs are the same either way;
+    drawing on a 2-core machine took about two thirds of the time). The PNGs are the same
+    either way;
     a figure the worker cannot draw (a model registered in this process only) is
     drawn here."""
     jrc = runs.results["jrc"]

@@ -89,7 +89,11 @@ def csv_text(df: pd.DataFrame) -> str:
     plain frames results are (numbers, booleans, simple strings): a sweep writes about
     150,000 rows in 141 files. Anything else is left to pandas."""
     names = [str(c) for c in df.columns]
-    cols = [_csv_column(df.iloc[:, j]) for j in range(len(names))] if len(names) > 1 else [None]
+    plain = len(names) > 1 and all(isinstance(c, str) for c in df.columns)
+    try:
+        cols = [_csv_column(df.iloc[:, j]) for j in range(len(names))] if plain else [None]
+    except TypeError:  # unhashable values (lists, dicts): pandas writes them
+        cols = [None]
     if any(c is None for c in cols) or any(not n or any(ch in n for ch in _CSV_SPECIAL)
                                            for n in names):
         return df.to_csv(index=False, lineterminator="\n")
@@ -113,7 +117,9 @@ def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in")
     fields as :func:`csv_text` writes them; a file with a column the fast writer leaves
     to pandas is written by pandas."""
     scn = scenarios.get(scenario)
-    if type(scn).jrc_parts is scenarios.Scenario.jrc_parts:
+    # the class nearest the scenario's own that gives either: a subclass may override frames
+    nearest = next(k for k in type(scn).__mro__ if {"jrc_parts", "jrc_frames"} & set(vars(k)))
+    if "jrc_parts" not in vars(nearest) or nearest is scenarios.Scenario:
         n = 0
         for rel, frame in scn.jrc_frames(results):
             write_csv_atomic(frame, out / rel)
@@ -124,7 +130,10 @@ def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in")
     for rel, rows, cols in scn.jrc_parts(results):
         for c in cols.values():
             if c not in fields:
-                text = _csv_column(results[c])
+                try:
+                    text = _csv_column(results[c])
+                except TypeError:  # unhashable values: pandas writes the file
+                    text = None
                 fields[c] = None if text is None else np.array(text, dtype=object)
         header = list(cols)
         if len(header) < 2 or any(fields[c] is None for c in cols.values()) or any(

@@ -314,14 +314,18 @@ def check_out(out, force: bool) -> Path:
     return io.check_out_dir(out)
 
 
-def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda s: None):
+def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda s: None,
+              figure_worker: bool = False):
     """Run every sweep once and write the tables (CSV and Markdown), the figures (PNG)
-    and ``report.md`` under ``out``. Returns the report's path."""
+    and ``report.md`` under ``out``. Returns the report's path. ``figure_worker``: draw
+    two figures in a second, spawned process (the command line does; from a script, that
+    process imports the script's ``__main__`` again, so its top level must be guarded by
+    ``if __name__ == "__main__":``)."""
     from . import figures
 
     out = check_out(out, force)
     t0 = time.perf_counter()
-    worker = figures.start_worker()
+    worker = figures.start_worker() if figure_worker else None
     try:
         return _reproduce(out, t0, worker, progress)
     finally:

@@ -79,5 +79,5 @@ def reproduced(tmp_path_factory):
     from jaxcutin import reproduce
 
     out = tmp_path_factory.mktemp("reproduce")
-    reproduce.reproduce(out)
+    reproduce.reproduce(out, figure_worker=True)
     return out

@@ -156,3 +156,23 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_an_executable_that_cannot_run_is_removed_and_rebuilt(cache, monkeypatch):
+    """Were an ``.xla`` written from a program JAX read from its own cache (here: its
+    cache hits go unseen), it would load but fail when run: the first run is checked, the
+    file removed and the program rebuilt from its export, with the same outputs."""
+    good = _run()
+    (exe,) = cache.glob("*.xla")
+    exe.unlink()
+    engine._COMPILED.clear()
+    class Unseen(list):
+        def __setitem__(self, i, v):  # the listener's count never moves
+            pass
+
+    monkeypatch.setattr(engine, "_CACHE_HITS", Unseen([0]))
+    _equal(good, _run())  # a JAX cache hit, kept as though compiled here
+    assert exe.exists()
+    engine._COMPILED.clear()
+    _equal(good, _run())  # its first run fails: removed, rebuilt
+    assert not exe.exists()

@@ -35,6 +35,8 @@ def _frames():
     yield pd.DataFrame({"a": ["", "y"], "b": [1, 2]}, dtype="str")
     yield pd.DataFrame({"only": [np.nan, 1.0]})
     yield pd.DataFrame({"a,b": [1], "c": [2]})
+    yield pd.DataFrame({np.nan: [1.5], "b": [2]})  # a label that is not text
+    yield pd.DataFrame({"a": pd.Series([[1, 2], {"k": 3}], dtype=object), "b": [1, 2]})
     yield pd.DataFrame({"a": pd.array([1, None], dtype="Int64"), "b": [0.5, 1.0]})
     yield pd.DataFrame({"s": pd.array(["x", "y,z", None], dtype="string"), "b": [1, 2, 3]})
     yield pd.DataFrame({"t": pd.to_datetime(["2026-12-16", "2026-12-17"]), "b": [1, 2]})
@@ -98,3 +100,21 @@ def test_jrc_layout_is_pandas_for_odd_results(tmp_path):
     res["min_ttc"] = res["min_ttc"].astype(object)
     res.loc[res.index[0], "min_ttc"] = "a,b"  # this column now leaves its files to pandas
     assert_layout_is_pandas(res, "cut_in", tmp_path / "b")
+
+
+def test_a_subclass_that_overrides_the_frames_is_written_from_them(tmp_path, monkeypatch):
+    """A plugin scenario subclassing a built-in one and overriding only ``jrc_frames``
+    gets its own files, not its parent's ``jrc_parts``."""
+    from pathlib import Path
+
+    from jaxcutin import scenarios
+    from jaxcutin.scenarios.cut_in import CutIn
+
+    class Mine(CutIn):
+        def jrc_frames(self, results):
+            yield Path("mine.csv"), results[["model", "crash"]]
+
+    monkeypatch.setattr(scenarios, "get", lambda name: Mine())
+    res = pd.DataFrame({"model": ["FSM", "RSS"], "crash": [True, False]})
+    assert io.write_jrc_layout(res, tmp_path, "mine") == 1
+    assert (tmp_path / "mine.csv").read_text() == "model,crash\nFSM,True\nRSS,False\n"

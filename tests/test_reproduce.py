@@ -174,8 +174,9 @@ def test_figure_jobs_fall_back_to_this_process():
             return f
 
     jobs = {"a": (str.upper, "fails"), "b": (str.upper, "ok"), "c": (str.lower, "HERE")}
-    assert figures.run_jobs(jobs, Worker(), ("a", "b")) == {
-        "a": "FAILS", "b": ("there", "OK"), "c": "here"}
+    with pytest.warns(RuntimeWarning, match="'a' is drawn here.*not registered there"):
+        assert figures.run_jobs(jobs, Worker(), ("a", "b")) == {
+            "a": "FAILS", "b": ("there", "OK"), "c": "here"}
     assert figures.run_jobs(jobs, None, ("a", "b")) == {"a": "FAILS", "b": "OK", "c": "here"}
 
 
@@ -184,8 +185,9 @@ def test_worker_draws_the_same_png(swept, tmp_path):
     process draws from the same sweep."""
     worker = figures.start_worker()
     try:
-        there = worker.submit(figures.ttc_maps, swept["jrc"], tmp_path / "there.png",
-                              *paper.TTC_MAP_PAIR).result()
+        rc = dict(figures._plt().rcParams)  # as draw_all submits it
+        there = worker.submit(figures._with_rc, rc, figures.ttc_maps, swept["jrc"],
+                              tmp_path / "there.png", *paper.TTC_MAP_PAIR).result()
     finally:
         worker.shutdown()
     here = figures.ttc_maps(swept["jrc"], tmp_path / "here.png", *paper.TTC_MAP_PAIR)

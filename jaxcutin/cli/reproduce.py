@@ -30,6 +30,6 @@ def run(a: argparse.Namespace) -> int:
 
     _err(f"jaxcutin reproduce: every table and figure of the paper into {a.out}, "
          f"{_devices()}")
-    path = rp.reproduce(a.out, force=True, progress=progress)
+    path = rp.reproduce(a.out, force=True, progress=progress, figure_worker=True)
     print(f"wrote {path} with its tables and figures ({time.perf_counter() - t0:.1f} s)")
     return 0
