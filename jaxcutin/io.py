@@ -17,8 +17,7 @@ import numpy as np
 import pandas as pd
 
 from . import scenarios
-from ._atomic import replace_atomic
-from ._atomic import umask as _umask  # noqa: F401  (the tests read it here)
+from ._atomic import replace_atomic, umask
 
 
 def check_out_dir(path: str | os.PathLike) -> Path:
@@ -71,7 +70,10 @@ def _csv_column(col: pd.Series) -> list[str] | None:
         text = uniques.astype(str).astype(object)
         text[np.isnan(uniques)] = ""
         return text[codes].tolist()
-    codes, uniques = pd.factorize(values, use_na_sentinel=False)
+    try:
+        codes, uniques = pd.factorize(values, use_na_sentinel=False)
+    except TypeError:  # unhashable values (lists, dicts): pandas writes them
+        return None
     uniques = np.asarray(uniques)
     if kind == "O":  # plain text; a missing value (None, NaN, NA) is written empty
         text = uniques.astype(object)
@@ -84,22 +86,25 @@ def _csv_column(col: pd.Series) -> list[str] | None:
     return uniques.astype(str).astype(object)[codes].tolist()
 
 
+def _fast_text(names: list, cols: list) -> str | None:
+    """The CSV text of columns ``cols`` (each its fields, from :func:`_csv_column`) under
+    the header ``names``, or None where pandas must write it (a column left to pandas, one
+    column only, a label that is not plain text)."""
+    if (len(names) < 2 or any(c is None for c in cols)
+            or any(not isinstance(n, str) or not n or any(ch in n for ch in _CSV_SPECIAL)
+                   for n in names)):
+        return None
+    return "\n".join([",".join(names), *map(",".join, zip(*cols, strict=True))]) + "\n"
+
+
 def csv_text(df: pd.DataFrame) -> str:
     """``df.to_csv(index=False)``, byte for byte (tested), several times faster for the
     plain frames results are (numbers, booleans, simple strings): a sweep writes about
     150,000 rows in 141 files. Anything else is left to pandas."""
-    names = [str(c) for c in df.columns]
-    plain = len(names) > 1 and all(isinstance(c, str) for c in df.columns)
-    try:
-        cols = [_csv_column(df.iloc[:, j]) for j in range(len(names))] if plain else [None]
-    except TypeError:  # unhashable values (lists, dicts): pandas writes them
-        cols = [None]
-    if any(c is None for c in cols) or any(not n or any(ch in n for ch in _CSV_SPECIAL)
-                                           for n in names):
-        return df.to_csv(index=False, lineterminator="\n")
-    lines = [",".join(names)]
-    lines.extend(map(",".join, zip(*cols, strict=True)))
-    return "\n".join(lines) + "\n"
+    names = list(df.columns)
+    cols = [_csv_column(df.iloc[:, j]) for j in range(len(names))] if len(names) > 1 else []
+    text = _fast_text(names, cols)
+    return df.to_csv(index=False, lineterminator="\n") if text is None else text
 
 
 def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, **kwargs) -> Path:
@@ -130,20 +135,16 @@ def write_jrc_layout(results: pd.DataFrame, out: Path, scenario: str = "cut_in")
     for rel, rows, cols in scn.jrc_parts(results):
         for c in cols.values():
             if c not in fields:
-                try:
-                    text = _csv_column(results[c])
-                except TypeError:  # unhashable values: pandas writes the file
-                    text = None
+                text = _csv_column(results[c])
                 fields[c] = None if text is None else np.array(text, dtype=object)
         header = list(cols)
-        if len(header) < 2 or any(fields[c] is None for c in cols.values()) or any(
-                not h or any(ch in h for ch in _CSV_SPECIAL) for h in header):
+        text = _fast_text(header, [None if fields[c] is None else fields[c][rows].tolist()
+                                   for c in cols.values()])
+        if text is None:
             frame = results.iloc[rows][list(cols.values())]
             frame.columns = header
             write_csv_atomic(frame, out / rel)
         else:
-            body = zip(*(fields[c][rows].tolist() for c in cols.values()), strict=True)
-            text = "\n".join([",".join(header), *map(",".join, body)]) + "\n"
             replace_atomic(out / rel, lambda f, text=text: f.write(text), mode="w")
         n += 1
     return n
@@ -306,7 +307,7 @@ class RunLock:
         import fcntl
 
         while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~umask())
             try:
                 fcntl.flock(fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
             except BlockingIOError:

@@ -11,6 +11,7 @@ import pytest
 
 import jaxcutin  # noqa: F401  (float64)
 from jaxcutin import _config, api, engine, models, scenarios
+from jaxcutin._atomic import umask
 
 CASES = pd.DataFrame({"ego_kmh": [60.0, 90.0, 120.0], "cut_in_kmh": [20.0, 50.0, 80.0],
                       "long_dist": [12.0, 30.5, 41.0], "lat_vel": [0.7, 1.3, 2.1]})
@@ -127,7 +128,7 @@ def test_the_kept_executable_gives_the_traced_ones_outputs(cache, monkeypatch, m
     _config.configure_cache()
     first = _run(model)  # traced, exported, compiled (JAX's cache is empty): kept
     (exe,) = cache.glob("*.xla")
-    assert exe.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    assert exe.stat().st_mode & 0o777 == 0o666 & ~umask()
     engine._COMPILED.clear()
     monkeypatch.setattr(engine, "_load_exported", _fail)
     monkeypatch.setattr(engine, "_export", _fail)
@@ -149,13 +150,6 @@ def test_a_damaged_executable_is_removed_and_one_from_jaxs_cache_not_kept(cache)
     _equal(good, _run())
     assert not list(cache.glob("*.xla"))
 
-
-def _umask() -> int:
-    import os
-
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def test_an_executable_that_cannot_run_is_removed_and_rebuilt(cache, monkeypatch):

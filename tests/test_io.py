@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from jaxcutin import io
+from jaxcutin._atomic import umask
 
 
 def _frames():
@@ -69,7 +70,7 @@ def test_write_csv_atomic_writes_it(tmp_path):
     df = next(_frames())
     path = io.write_csv_atomic(df, tmp_path / "x.csv")
     assert path.read_bytes() == df.to_csv(index=False).encode()
-    assert path.stat().st_mode & 0o777 == 0o666 & ~io._umask()
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask()
 
 
 def assert_layout_is_pandas(results, scenario, tmp_path):
