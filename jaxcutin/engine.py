@@ -639,6 +639,69 @@ def share_tracks(scn, model: SafetyModel, params, cases):
     return first, index.reshape(-1).astype(np.int32)
 
 
+_HASH_WEIGHTS = np.random.default_rng(20261217).integers(1, 2**32, (2, 4096), np.uint64) | 1
+
+
+READINGS_CHUNK = 1024  # cases per vmap of the pre-pass keys: their tracks stay small
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _readings(scn, model: SafetyModel, static, params, cases):
+    """Every case's :attr:`~SafetyModel.prepass_key` (``(n, loop indices)`` int32) and two
+    32-bit polynomial hashes of it (``(n, 2)`` uint32; equal keys, equal hashes), in
+    chunks of :data:`READINGS_CHUNK` cases (the tracks are not kept)."""
+
+    def one(pc):
+        key = model.prepass_key(pc[0], scn.lateral_track(pc[1], static)).astype(jnp.int32)
+        w = np.resize(_HASH_WEIGHTS, (2, key.shape[0])).astype(np.uint32)
+        return key, jnp.sum(key.astype(jnp.uint32)[None] * jnp.asarray(w), axis=1)
+
+    return jax.lax.map(one, (params, cases), batch_size=READINGS_CHUNK)
+
+
+def share_readings(scn, model: SafetyModel, static, params, cases):
+    """``(representatives, index)`` of the distinct pre-pass keys and parameters, as
+    :func:`share_tracks` gives them for tracks: the pre-pass reads the track only through
+    :attr:`~SafetyModel.prepass_key`, so cases equal in their keys (every loop index) and
+    parameters share one pre-pass. The keys are hashed; equality is then checked on the
+    keys themselves, so a collision of hashes only costs an exact search."""
+    keys, h = _readings(scn, model, static, params, cases)
+    keys, h = np.asarray(keys), np.asarray(h).astype(np.uint64)
+    cols = [(h[:, 0] << np.uint64(32)) | h[:, 1]]
+    cols = [cols[0].view(np.int64)] + [
+        np.asarray(x).astype(np.float64).view(np.int64) if np.asarray(x).dtype.kind == "f"
+        else np.asarray(x).astype(np.int64) for x in jax.tree.leaves(params)]
+    bits = np.stack(cols, axis=1)
+    if (bits[:, 1:] == bits[:1, 1:]).all():  # one parameter set (Monte Carlo, rare events)
+        bits = bits[:, :1]
+    _, first, index = np.unique(bits, axis=0, return_index=True, return_inverse=True)
+    index = index.reshape(-1).astype(np.int32)
+    rep = first[index]
+    step = 8192
+    if not all(np.array_equal(keys[i:i + step], keys[rep[i:i + step]])
+               for i in range(0, len(keys), step)):  # a collision of hashes: search exactly
+        rows = np.concatenate([keys, np.ascontiguousarray(bits[:, 1:]).view(np.int32)], axis=1)
+        void = rows.view(np.dtype((np.void, rows.shape[1] * rows.itemsize))).ravel()
+        _, first, index = np.unique(void, return_index=True, return_inverse=True)
+        index = index.reshape(-1).astype(np.int32)
+    return first, index
+
+
+def _readings_bucket(n_first: int, n_pad: int, key_of) -> int:
+    """The representatives' batch for :func:`share_readings`: a power of two of at least
+    two pre-pass chunks, so that the pre-pass runs in whole chunks of
+    :data:`PREPASS_CHUNK`, as it does per case (its last bits depend on the batch: see
+    docs/development.md); an already compiled program with room for them is reused (one
+    program per model per run). 0: sharing would not halve the work."""
+    n = max(2 * PREPASS_CHUNK, 1 << (n_first - 1).bit_length())
+    while n <= n_pad // 2:
+        if key_of(n) in _COMPILED:
+            return n
+        n *= 2
+    n = max(2 * PREPASS_CHUNK, 1 << (n_first - 1).bit_length())
+    return n if n <= n_pad // 2 else 0
+
+
 def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
             share: bool = True, min_cases: int = 0, perception=None):
     """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
@@ -667,14 +730,26 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     q = perception
     if q is not None:
         q = _pad_axes(q, percep.Sample.case_axes(), n_pad)
+    static = (scn, model, scn.static(cases), bool(trace))
+
+    def key_of(n_shared):
+        return (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p),
+                None if q is None else jax.tree.map(lambda x: (np.shape(x), x.dtype.name), q))
+
     shared, n_shared = None, 0
     if model.prepass is not None and share and q is None:
         first, index = share_tracks(scn, model, p, c)
         # where most tracks differ (continuous lateral speeds) sharing saves little, and
         # the program's shape would follow the count of distinct tracks
-        share = len(first) <= SHARE_MAX * n_pad
-    if share and model.prepass is not None and q is None:
-        n_shared = bucket_cases(len(first))
+        if len(first) <= SHARE_MAX * n_pad:
+            n_shared = bucket_cases(len(first))
+        elif (model.prepass_key is not None and n_dev == 1
+              and n_pad >= 4 * PREPASS_CHUNK):
+            # the tracks differ, but the pre-pass may read them alike (the DBN's binned
+            # readings): shared by key, in whole pre-pass chunks as it runs per case
+            first, index = share_readings(scn, model, static[2], p, c)
+            n_shared = _readings_bucket(len(first), n_pad, key_of)
+    if n_shared:
         first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
         shared = (jax.tree.map(lambda x: x[first], p), jax.tree.map(lambda x: x[first], c),
                   index)
@@ -684,9 +759,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
             q = shard_cases(q, percep.Sample.case_axes())
         if shared is not None:
             shared = (*replicate(shared[:2]), shard_cases(shared[2]))
-    static = (scn, model, scn.static(cases), bool(trace))
-    key = (*static, n_pad, n_shared, dtype.name, jax.tree.structure(p),
-           None if q is None else jax.tree.map(lambda x: (np.shape(x), x.dtype.name), q))
+    key = key_of(n_shared)
     fn = _COMPILED.get(key)
     if fn is None:
         fn = _COMPILED[key] = _compile(static, (p, c, shared, q))

@@ -8,9 +8,12 @@ Cases are a Monte Carlo run's (``montecarlo.sample``, the uniform distribution: 
 case has a lateral track of its own, as in Monte Carlo, perception and rare-event
 runs). For each batch size each row compiles apart (``engine.prepare``, compilation
 cache off) and reports the median of ``--runs`` steady runs of the whole scan:
-``CC_human_driver`` (the baseline step) and ``DBN, no shared tracks`` (every case
-filters its own lateral track in the pre-pass); with ``--prepass`` also the pre-pass
-alone (``engine.prepasses``), per case-slice.
+``CC_human_driver`` (the baseline step), ``DBN, no shared tracks`` (every case
+filters its own lateral track in the pre-pass, ``share=False``) and ``DBN, shared
+readings`` (what Monte Carlo runs: one filter per distinct sequence of binned readings,
+``engine.share_readings``; the time includes ``prepare``, which computes and searches
+the readings every run); with ``--prepass`` also the pre-pass alone
+(``engine.prepasses``), per case-slice.
 
 ``--window`` times the bare filters on random evidence instead, the DBN's window filter
 (vmapped ``window_update``) against the batched reformulation
@@ -81,6 +84,19 @@ def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
         label = name if m.prepass is None else f"{name}, no shared tracks"
         rows.append({"what": label, "compile_s": compile_s, "run_s": run_s,
                      "ns": 1e9 * run_s / (n * steps)})
+        if m.prepass_key is not None:  # the tracks differ; their binned readings repeat
+            engine._COMPILED.clear()
+            t0 = time.perf_counter()
+            engine.prepare(scn, m, cases, m.params_cls())
+            compile_s = time.perf_counter() - t0
+            p = engine.broadcast_params(m.params_cls(), n)
+            distinct = len(engine.share_readings(scn, m, static, p, cases)[0])
+            # prepare in the time: the readings' keys and their search are per-run work
+            run_s = median_s(lambda s=scn, m=m, c=cases: engine.prepare(s, m, c, m.params_cls())()[
+                "crash"].block_until_ready(), runs)
+            rows.append({"what": f"{name}, shared readings ({distinct:,} distinct; prepare "
+                                 "timed)", "compile_s": compile_s, "run_s": run_s,
+                         "ns": 1e9 * run_s / (n * steps)})
         if prepass and m.prepass is not None:  # the pre-pass alone
             p = engine.broadcast_params(m.params_cls(), n)
             pre = jax.jit(partial(engine.prepasses, scn, m, static))

@@ -95,3 +95,86 @@ def test_a_prepass_needs_a_lateral_track():
     lane = jaxcutin.scenarios.get("cut_out")
     assert "lateral track" in lane.supports(reader)
     assert CUT_IN.supports(reader) is None
+
+
+def _alike_readings(n=1024, distinct=40, seed=4, dtype=np.float64):
+    """Monte Carlo-like cases: every lateral speed differs (by a little: 1e-9 m/s, or a
+    ten-thousandth in float32), but they come from ``distinct`` speeds, so most cases'
+    binned readings repeat."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0.05, 2.5, distinct)[rng.integers(0, distinct, n)]
+    lat = (base * (1 + rng.uniform(0, 1e-4, n)) if dtype == np.float32
+           else base + rng.uniform(0, 1e-9, n))
+    df = pd.DataFrame({"ego_kmh": rng.uniform(20, 140, n), "long_dist": rng.uniform(1, 80, n),
+                       "lat_vel": lat})
+    df["cut_in_kmh"] = df["ego_kmh"] * rng.uniform(0.1, 0.9, n)
+    return _leaves(df, dtype)
+
+
+@pytest.mark.parametrize("slices, dtype", [
+    (0, np.float64), pytest.param(3, np.float32, marks=pytest.mark.slow)])
+def test_prepass_shared_by_readings_equals_one_per_case(slices, dtype):
+    """Cases whose tracks all differ but whose readings repeat share the filter (one per
+    distinct reading sequence): every output bit for bit what each case's own gives."""
+    cases = _alike_readings(dtype=dtype)
+    params = dataclasses.replace(DBN.params_cls(), slices=slices)
+    p = engine.broadcast_params(params, cases.n, dtype)
+    static = CUT_IN.static(cases)
+    assert len(engine.share_tracks(CUT_IN, DBN, p, cases)[0]) > cases.n / 2
+    first, index = engine.share_readings(CUT_IN, DBN, static, p, cases)
+    assert 10 <= len(first) <= 256
+    engine._COMPILED.clear()
+    shared = engine.prepare(CUT_IN, DBN, cases, params)()
+    assert [k[5] for k in engine._COMPILED] == [256]  # 256 representatives, not 1,024 cases
+    alone = engine.prepare(CUT_IN, DBN, cases, params, share=False)()
+    assert shared.keys() == alone.keys()
+    for k in shared:
+        assert np.asarray(shared[k]).tobytes() == np.asarray(alone[k]).tobytes(), k
+    # the pre-pass itself, representatives shuffled across the batch's lanes
+    pre = jax.jit(lambda p, c: engine.prepasses(CUT_IN, DBN, static, p, c))
+    full = pre(p, cases)
+    rep = np.random.default_rng(0).permutation(np.resize(first, 256))
+    got = pre(*(jax.tree.map(lambda x: np.asarray(x)[rep], t) for t in (p, cases)))
+    where = {int(r): j for j, r in enumerate(rep)}
+    at = np.array([where[int(first[i])] for i in index])
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(got), strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b)[at].tobytes()
+
+
+def test_share_readings_groups_cases_by_equal_readings_and_parameters(monkeypatch):
+    cases = _alike_readings(n=600)
+    static = CUT_IN.static(cases)
+    p = engine.broadcast_params(DBN.params_cls(), cases.n)
+    keys = np.asarray(jax.vmap(lambda c: dbn.prepass_key(
+        DBN.params_cls(), CUT_IN.lateral_track(c, static)))(cases))
+    first, index = engine.share_readings(CUT_IN, DBN, static, p, cases)
+    assert (keys[first][index] == keys).all()
+    assert len({keys[i].tobytes() for i in first}) == len(first) < 60
+    # a parameter that differs per case splits the groups
+    half = dataclasses.replace(p, s_v=np.where(np.arange(cases.n) % 2, 0.062, 0.07))
+    first2, _ = engine.share_readings(CUT_IN, DBN, static, half, cases)
+    assert len(first) < len(first2) <= 2 * len(first)
+    # colliding hashes (here: all alike) cost an exact search, not a wrong group
+    real = engine._readings
+
+    def colliding(*args):
+        k, h = real(*args)
+        return k, h * 0
+
+    monkeypatch.setattr(engine, "_readings", colliding)
+    first3, index3 = engine.share_readings(CUT_IN, DBN, static, p, cases)
+    assert (keys[first3][index3] == keys).all() and len(first3) == len(first)
+
+
+def test_readings_reuse_a_compiled_program_with_room(monkeypatch):
+    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
+
+    def key_of(n):
+        return ("k", n)
+
+    assert engine._readings_bucket(100, 4096, key_of) == 256  # two pre-pass chunks at least
+    assert engine._readings_bucket(300, 4096, key_of) == 512
+    assert engine._readings_bucket(1500, 2048, key_of) == 0  # would not halve the work
+    engine._COMPILED[key_of(1024)] = object()
+    assert engine._readings_bucket(100, 4096, key_of) == 1024  # one program per run
+    assert engine._readings_bucket(1500, 4096, key_of) == 2048

@@ -115,6 +115,12 @@ class SafetyModel:
     # changes (the DBN's filter of lateral evidence): the engine runs it once per
     # distinct track and parameter set (:func:`jaxcutin.engine.prepare`)
     prepass: Callable[[Any, LateralTrack], Any] | None = None
+    # what of the lateral track the pre-pass reads: ``prepass_key(params, track)`` -> an
+    # integer array over loop indices (the DBN: its measured nodes' states). Cases whose
+    # keys and parameters are equal have equal pre-passes, bit for bit, so the engine
+    # runs it once per distinct key where the tracks themselves all differ (continuous
+    # lateral speeds: Monte Carlo, rare events). None: shared only by equal tracks
+    prepass_key: Callable[[Any, LateralTrack], Any] | None = None
     # per-case outputs from the final state: ``outcome(state) -> {name: value}`` (the
     # DBN's count of filter restarts); they become result columns of the model's rows
     outcome: Callable[[Any], dict] | None = None

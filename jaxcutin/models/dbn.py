@@ -191,6 +191,14 @@ def prepass(p: DBNParams, track) -> LEPre:
     return LEPre(p_le, jnp.cumsum(restarted.astype(jnp.int32)))
 
 
+def prepass_key(p: DBNParams, track):
+    """What :func:`prepass` reads of a lateral track: the measured nodes' states at every
+    loop index, one code each (``dy0`` state times the ``V`` states plus the ``V`` state).
+    The filter is a function of these and the parameters alone."""
+    e_d, e_v = evidence(p, track.y_m, track.width_m, track.vy_mps)
+    return e_d * len(GRID.v_mess) + e_v
+
+
 def predicted_ahead(p: DBNParams, o: Obs):
     """The trajectory prediction: with the cut-in car closing in laterally, is the ego
     ahead of it (centre to centre) when it reaches the ego's side, after
@@ -257,7 +265,7 @@ def describe_trace(df, p: DBNParams) -> list[str]:
 
 MODEL = SafetyModel(
     "DBN", DBNParams, init, {"cut_in": check}, react, stops_early=True, smooth=True,
-    prepass=prepass, outcome=outcome,
+    prepass=prepass, prepass_key=prepass_key, outcome=outcome,
     explain=explain, describe_trace=describe_trace, colour="black", marker="x",
     source="Talluri, Madsen, Weidl, Enhancing Safety Standards in Automated Systems Using "
            "Dynamic Bayesian Networks (jaxcutin.paper)",
