@@ -109,13 +109,14 @@ def _with_protocol(cases, protocol: str):
 def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
             protocol: str = "jrc", trace: bool = False, min_cases: int = 0,
             perception: percep.Perception | None = None, seed: int = 0, draw: int = 0,
-            share: bool = True, measures: bool = True):
+            share: bool | str = True, measures: bool = True):
     """``(execute, extra)``: the compiled scan of ``model`` over ``frame``'s cases (call
     ``execute()`` for the outcome dict, and rows with ``trace``) and the scenario's extra
     result columns. ``min_cases``: see :func:`jaxcutin.engine.prepare`. ``perception``:
     the model reads the other vehicle through it, in draw ``draw`` of ``seed``
     (:mod:`jaxcutin.perception`; None or all zero: the exact state). ``share=False``: a
-    pre-pass runs per case (cases that share no lateral track; the same numbers).
+    pre-pass runs per case, shared by neither tracks nor readings; ``"readings"``: by
+    readings only (:func:`jaxcutin.engine.prepare`).
     ``measures=False``: the scenario without its crash severity and criticality measures
     (:meth:`~jaxcutin.scenarios.base.Scenario.crash_only`: the crash, its type, the danger
     score and the minTTC unchanged, the scan faster), for callers that read nothing else.

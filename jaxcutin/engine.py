@@ -702,8 +702,30 @@ def _readings_bucket(n_first: int, n_pad: int, key_of) -> int:
     return n if n <= n_pad // 2 else 0
 
 
+def plan_sharing(scn, model: SafetyModel, static, params, cases, share=True, key_of=None):
+    """``(representatives, index, batch)`` of the pre-pass of these (padded) cases, shared
+    by tracks or by readings as :func:`prepare` says, or ``(None, None, 0)``: per case.
+    ``key_of(batch)``: the program's key (a program with room is reused)."""
+    n_pad = n_cases(cases)
+    if share != "readings":
+        first, index = share_tracks(scn, model, params, cases)
+        # where most tracks differ (continuous lateral speeds) sharing them saves little,
+        # and the program's shape would follow the count of distinct tracks
+        if len(first) <= SHARE_MAX * n_pad:
+            return first, index, bucket_cases(len(first))
+    if (model.prepass_key is not None and jax.local_device_count() == 1
+            and n_pad >= 4 * PREPASS_CHUNK):
+        # the tracks differ, but the pre-pass may read them alike (the DBN's binned
+        # readings): shared by key, in whole pre-pass chunks as it runs per case
+        first, index = share_readings(scn, model, static, params, cases)
+        n_shared = _readings_bucket(len(first), n_pad, key_of or (lambda n: None))
+        if n_shared:
+            return first, index, n_shared
+    return None, None, 0
+
+
 def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
-            share: bool = True, min_cases: int = 0, perception=None):
+            share: bool | str = True, min_cases: int = 0, perception=None):
     """Compile (or reuse) the scan of ``model`` over ``cases``; return a function that runs it.
 
     Parameters are broadcast to per-case arrays, small batches are padded to a bucket
@@ -711,8 +733,14 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     model, the scenario's static configuration, the batch bucket, the dtype and the
     parameter structure (at most :data:`MAX_PROGRAMS` kept). A model's pre-pass runs once
     per distinct track (:func:`share_tracks`) where at most :data:`SHARE_MAX` of the
-    padded cases have tracks of their own, else (and with ``share=False``) once per case:
-    the same numbers, bit for bit, and one program whatever the count of distinct tracks.
+    padded cases have tracks of their own; else, for a model with a
+    :attr:`~SafetyModel.prepass_key` and at least 512 padded cases, once per distinct key
+    (:func:`share_readings`: the DBN's binned readings, which repeat where the continuous
+    tracks do not) where that halves the work; else (and with ``share=False``) once per
+    case: the same numbers (bit for bit, but that a pre-pass's last bits can depend on
+    its batch below 128 cases: docs/development.md, 2026-12-16; the keys are shared in
+    whole chunks of 128, as per case, so they give the per-case bits).
+    ``share="readings"``: by keys only, never by tracks (bit for bit the per-case numbers).
     ``min_cases``: pad to at least that many cases, so that batches of several sizes
     share one compiled program (a Monte Carlo run's last chunk, bisection steps).
     ``perception``: the perceived watched vehicle of these cases (:func:`perceive`;
@@ -738,17 +766,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
 
     shared, n_shared = None, 0
     if model.prepass is not None and share and q is None:
-        first, index = share_tracks(scn, model, p, c)
-        # where most tracks differ (continuous lateral speeds) sharing saves little, and
-        # the program's shape would follow the count of distinct tracks
-        if len(first) <= SHARE_MAX * n_pad:
-            n_shared = bucket_cases(len(first))
-        elif (model.prepass_key is not None and n_dev == 1
-              and n_pad >= 4 * PREPASS_CHUNK):
-            # the tracks differ, but the pre-pass may read them alike (the DBN's binned
-            # readings): shared by key, in whole pre-pass chunks as it runs per case
-            first, index = share_readings(scn, model, static[2], p, c)
-            n_shared = _readings_bucket(len(first), n_pad, key_of)
+        first, index, n_shared = plan_sharing(scn, model, static[2], p, c, share, key_of)
     if n_shared:
         first = np.concatenate([first, np.repeat(first[:1], n_shared - len(first))])
         shared = (jax.tree.map(lambda x: x[first], p), jax.tree.map(lambda x: x[first], c),

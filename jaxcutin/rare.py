@@ -103,10 +103,11 @@ class Simulator:
             part = cases.iloc[lo:lo + self.batch].reset_index(drop=True)
             # padded to a power of two from 256 to the batch (a few compiled programs: a
             # bisection step of a few hundred cases is not padded to thousands); continuous
-            # lateral speeds share no pre-pass (share=False keeps the program's shape fixed)
+            # lateral speeds share no track, but the DBN's filter is shared by equal binned
+            # readings (engine.share_readings; a compiled program with room is reused)
             size = min(self.batch, max(256, 1 << (len(part) - 1).bit_length()))
             execute, _ = api.prepare("cut_in", self.model, part, self.params, self.dtype,
-                                     self.protocol, min_cases=size, share=False,
+                                     self.protocol, min_cases=size, share="readings",
                                      measures=False)  # reads the crash and score only
             out = execute()
             crash.append(np.asarray(out["crash"], bool))
