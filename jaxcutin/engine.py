@@ -33,7 +33,7 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from functools import partial
 from typing import Any, NamedTuple
@@ -552,6 +552,9 @@ class _Programs(OrderedDict):
 
 
 MAX_PROGRAMS = 32
+# programs made in this process by model name (compiled, or read from the cache folder):
+# what a run's log reports (Monte Carlo: one per model and run)
+PROGRAMS: Counter = Counter()
 _COMPILED: _Programs = _Programs()
 SHARE_MAX = 0.5  # a pre-pass is shared when its distinct tracks are at most this share
 
@@ -687,18 +690,34 @@ def share_readings(scn, model: SafetyModel, static, params, cases):
     return first, index
 
 
+READINGS_ROOM = 1.25  # a new program's room for representatives: the next chunks' counts vary
+
+
+def _room(n_first: int, n_pad: int, key_of) -> int:
+    """The smallest batch of representatives, in whole pre-pass chunks (at least two), of a
+    program already compiled for these inputs that has room for ``n_first`` (0: none)."""
+    room = [k[5] for k in _COMPILED
+            if isinstance(k, tuple) and len(k) > 5 and isinstance(k[5], int)
+            and k[5] >= max(n_first, 2 * PREPASS_CHUNK) and k[5] % PREPASS_CHUNK == 0
+            and k[5] <= n_pad // 2 and k == key_of(k[5])]
+    return min(room, default=0)
+
+
 def _readings_bucket(n_first: int, n_pad: int, key_of) -> int:
-    """The representatives' batch for :func:`share_readings`: a power of two of at least
-    two pre-pass chunks, so that the pre-pass runs in whole chunks of
-    :data:`PREPASS_CHUNK`, as it does per case (its last bits depend on the batch: see
-    docs/development.md); an already compiled program with room for them is reused (one
-    program per model per run). 0: sharing would not halve the work."""
-    n = max(2 * PREPASS_CHUNK, 1 << (n_first - 1).bit_length())
-    while n <= n_pad // 2:
-        if key_of(n) in _COMPILED:
-            return n
-        n *= 2
-    n = max(2 * PREPASS_CHUNK, 1 << (n_first - 1).bit_length())
+    """The representatives' batch for :func:`share_readings`: whole pre-pass chunks of
+    :data:`PREPASS_CHUNK` (at least two), as the pre-pass runs per case (its last bits
+    depend on the batch below 128 cases: docs/development.md, 2026-12-16). The smallest
+    program already compiled with room for them is reused; a new one gets a quarter more
+    room (:data:`READINGS_ROOM`), so that the next chunks of a Monte Carlo run, whose counts
+    differ by a few per cent, fit it: one program per model and run. 0: sharing would not
+    halve the work."""
+    if n_first > n_pad // 2:
+        return 0
+    room = _room(n_first, n_pad, key_of)
+    if room:
+        return room
+    n = -(-int(READINGS_ROOM * n_first) // PREPASS_CHUNK) * PREPASS_CHUNK
+    n = max(2 * PREPASS_CHUNK, n)
     return n if n <= n_pad // 2 else 0
 
 
@@ -712,7 +731,12 @@ def plan_sharing(scn, model: SafetyModel, static, params, cases, share=True, key
         # where most tracks differ (continuous lateral speeds) sharing them saves little,
         # and the program's shape would follow the count of distinct tracks
         if len(first) <= SHARE_MAX * n_pad:
-            return first, index, bucket_cases(len(first))
+            n = bucket_cases(len(first))
+            if n >= 2 * PREPASS_CHUNK and key_of is not None:
+                # whole pre-pass chunks either way (the same bits): a program compiled with
+                # room will do (a Monte Carlo run's padded last chunk: no second program)
+                n = _room(len(first), n_pad, key_of) or n
+            return first, index, n
     if (model.prepass_key is not None and jax.local_device_count() == 1
             and n_pad >= 4 * PREPASS_CHUNK):
         # the tracks differ, but the pre-pass may read them alike (the DBN's binned
@@ -781,6 +805,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     fn = _COMPILED.get(key)
     if fn is None:
         fn = _COMPILED[key] = _compile(static, (p, c, shared, q))
+        PROGRAMS[model.name] += 1
 
     def execute():
         return jax.tree.map(lambda x: x[:n], fn(p, c, shared, q))

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import api, checks, io, scenarios, stats
+from . import api, checks, engine, io, scenarios, stats
 from . import models as model_registry
 from .models import params as model_params
 from .progress import progress_bar
@@ -321,6 +321,7 @@ def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):
     tq = progress_bar(sum(min(run.chunk, run.cases - i * run.chunk) for i in todo), "cases",
                       "montecarlo", bar, unit_scale=True) if todo else None
     t0, n_run = time.perf_counter(), 0
+    made = {m: engine.PROGRAMS[m] for m in run.models}
     for i in todo:
         res = run.run_chunk(i)
         _write_parquet(res, _part(out, i))
@@ -337,6 +338,11 @@ def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):
                 f"ETA {left / rate:.0f} s")
     if tq is not None:
         tq.close()
+    if todo:
+        made = {m: engine.PROGRAMS[m] - k for m, k in made.items()}
+        say("programs made (compiled, or read from the cache): " + ", ".join(
+            f"{m} {k}" for m, k in made.items()) + (
+            " (at most one per model)" if set(made.values()) <= {0, 1} else ""))
     # the other processes' chunks: done where their files match their records
     for i in range(run.n_chunks):
         part = _part(out, i)

@@ -190,8 +190,10 @@ def limits(df: pd.DataFrame, scen: str, dtype: str, params: dict | None) -> pd.D
 
 # ---- whole commands ---------------------------------------------------------------------
 
+# the command's own output is kept back, but for its last lines where it fails
 _WRAPPER = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-            "subprocess.run(sys.argv[1:], check=True, capture_output=True); "
+            "r = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+            "r.returncode and sys.exit((r.stdout + r.stderr)[-6000:]); "
             "print(time.perf_counter() - t, "
             "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
 
@@ -218,9 +220,11 @@ def _run_command(args: list[str], env: dict, tree: str | None = None,
     """``(seconds, peak resident MB)`` of one run of ``jaxcutin ARGS`` (or ``prefix ARGS``)
     in a fresh process."""
     cmd = (prefix or _jaxcutin(tree)) + list(args)
-    out = subprocess.run([sys.executable, "-c", _WRAPPER, *cmd], check=True,
-                         capture_output=True, text=True, env=env,
-                         cwd=str(tree) if tree and prefix else None)
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, *cmd], capture_output=True,
+                         text=True, env=env, cwd=str(tree) if tree and prefix else None)
+    if out.returncode:
+        sys.exit(f"bench: {' '.join(cmd[-8:])} failed (exit {out.returncode}); its last "
+                 f"output:\n{out.stderr}")
     seconds, kb = out.stdout.split()[-2:]
     return float(seconds), float(kb) / 1024
 
@@ -381,7 +385,7 @@ def whole_commands(a) -> dict:
         cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all"] = bench_command(
             mc, 1, trees, warm_only=True)
     if a.tests:
-        fast = ["-m", "not slow", "-q", "-p", "no:cacheprovider", "tests"]
+        fast = ["-m", "not slow", "-n", "2", "-q", "-p", "no:cacheprovider", "tests"]
         by_tree = {}
         for tree in trees:
             r = bench_command(fast, 1, (tree,), prefix=_pytest_prefix(tree))

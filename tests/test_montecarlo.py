@@ -291,3 +291,41 @@ def test_lane_scenarios_sample_their_own_columns(tmp_path):
         assert abs(est.loc[model, "crash_prob"] - p) <= 3 * math.sqrt(p * (1 - p) / 6000), model
     with pytest.raises(ValueError, match="unknown column 'ego_kmh'"):
         mc.parse_ranges("ego_kmh=1:2", "cut_out")
+
+
+def _dbn_run(out, said=None):
+    return mc.montecarlo(1400, out, progress=None if said is None else said.append, bar=False,
+                         models=["DBN"],
+                         chunk=600, seed=3)
+
+
+def test_a_dbn_run_makes_one_program_and_shares_its_filter_by_readings(tmp_path, monkeypatch):
+    """Three chunks (the last padded): every case its own lateral track, the filter shared
+    by binned readings, and one program for the run, said in the log."""
+    from jaxcutin import engine
+
+    engine._COMPILED.clear()
+    plans = []
+    real = engine.plan_sharing
+
+    def watch(*a, **k):
+        plans.append(real(*a, **k))
+        return plans[-1]
+
+    monkeypatch.setattr(engine, "plan_sharing", watch)
+    said = []
+    _dbn_run(tmp_path / "shared", said)
+    assert "programs made (compiled, or read from the cache): DBN 1 (at most one per model)" \
+        in said
+    assert len(plans) == 3 and all(0 < len(p[0]) < p[2] <= 512 for p in plans)
+
+
+@pytest.mark.slow
+def test_a_dbn_run_shared_by_readings_equals_one_filter_per_case(tmp_path, monkeypatch):
+    from jaxcutin import engine
+
+    _dbn_run(tmp_path / "shared")
+    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "plan_sharing", lambda *a, **k: (None, None, 0))
+    _dbn_run(tmp_path / "alone")
+    assert _files(tmp_path / "shared") == _files(tmp_path / "alone")

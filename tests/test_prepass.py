@@ -170,32 +170,13 @@ def test_readings_reuse_a_compiled_program_with_room(monkeypatch):
     monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
 
     def key_of(n):
-        return ("k", n)
+        return ("scn", "model", "static", False, 4096, n, "float64")
 
     assert engine._readings_bucket(100, 4096, key_of) == 256  # two pre-pass chunks at least
-    assert engine._readings_bucket(300, 4096, key_of) == 512
+    assert engine._readings_bucket(300, 4096, key_of) == 384  # a quarter more, whole chunks
     assert engine._readings_bucket(1500, 2048, key_of) == 0  # would not halve the work
     engine._COMPILED[key_of(1024)] = object()
+    engine._COMPILED[("other", "model", "static", False, 4096, 512, "float64")] = object()
     assert engine._readings_bucket(100, 4096, key_of) == 1024  # one program per run
-    assert engine._readings_bucket(1500, 4096, key_of) == 2048
-
-
-def test_tracks_shared_first_readings_where_asked():
-    """Few lateral speeds: shared by track (the grids' way); ``share="readings"`` (rare
-    events) shares by readings only, in whole pre-pass chunks, as per case."""
-    rng = np.random.default_rng(7)
-    frame = pd.DataFrame({"ego_kmh": rng.uniform(20, 140, 1024),
-                          "long_dist": rng.uniform(1, 80, 1024),
-                          "lat_vel": rng.choice(np.linspace(0.1, 2.5, 18), 1024)})
-    frame["cut_in_kmh"] = frame["ego_kmh"] * 0.5
-    cases = _leaves(frame)
-    static = CUT_IN.static(cases)
-    p = engine.broadcast_params(DBN.params_cls(), cases.n)
-    first, index, n = engine.plan_sharing(CUT_IN, DBN, static, p, cases)
-    assert (len(first), n) == (18, 32)
-    lat = frame["lat_vel"].to_numpy()
-    assert (lat[first][index] == lat).all()
-    first, index, n = engine.plan_sharing(CUT_IN, DBN, static, p, cases, share="readings")
-    assert 1 < len(first) <= 18 and n == 256
-    small = jax.tree.map(lambda x: x[:256], (p, cases))  # under two chunks' worth of room
-    assert engine.plan_sharing(CUT_IN, DBN, static, *small, share="readings")[2] == 0
+    assert engine._readings_bucket(1000, 4096, key_of) == 1024
+    assert engine._readings_bucket(1500, 4096, key_of) == 1920
