@@ -761,10 +761,10 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     :attr:`~SafetyModel.prepass_key` and at least 512 padded cases, once per distinct key
     (:func:`share_readings`: the DBN's binned readings, which repeat where the continuous
     tracks do not) where that halves the work; else (and with ``share=False``) once per
-    case: the same numbers (bit for bit, but that a pre-pass's last bits can depend on
-    its batch below 128 cases: docs/development.md, 2026-12-16; the keys are shared in
-    whole chunks of 128, as per case, so they give the per-case bits).
-    ``share="readings"``: by keys only, never by tracks (bit for bit the per-case numbers).
+    case (:func:`plan_sharing`). Keys are filtered in whole chunks of 128 cases, as per
+    case, so they give the per-case numbers bit for bit; shared tracks do too, but that a
+    pre-pass's last bits can depend on its batch where fewer than 128 tracks are shared
+    (docs/development.md, 2026-12-16). ``share="readings"``: by keys only, never by tracks.
     ``min_cases``: pad to at least that many cases, so that batches of several sizes
     share one compiled program (a Monte Carlo run's last chunk, bisection steps).
     ``perception``: the perceived watched vehicle of these cases (:func:`perceive`;
