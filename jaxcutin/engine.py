@@ -651,13 +651,15 @@ READINGS_CHUNK = 1024  # cases per vmap of the pre-pass keys: their tracks stay 
 @partial(jax.jit, static_argnums=(0, 1, 2))
 def _readings(scn, model: SafetyModel, static, params, cases):
     """Every case's :attr:`~SafetyModel.prepass_key` (``(n, loop indices)`` int32) and two
-    32-bit polynomial hashes of it (``(n, 2)`` uint32; equal keys, equal hashes), in
+    32-bit hashes of it, random-weighted sums mod 2**32 (``(n, 2)`` uint32; equal keys,
+    equal hashes), in
     chunks of :data:`READINGS_CHUNK` cases (the tracks are not kept)."""
 
     def one(pc):
         key = model.prepass_key(pc[0], scn.lateral_track(pc[1], static)).astype(jnp.int32)
         w = np.resize(_HASH_WEIGHTS, (2, key.shape[0])).astype(np.uint32)
-        return key, jnp.sum(key.astype(jnp.uint32)[None] * jnp.asarray(w), axis=1)
+        return key, jnp.sum(key.astype(jnp.uint32)[None] * jnp.asarray(w), axis=1,
+                            dtype=jnp.uint32)  # mod 2**32
 
     return jax.lax.map(one, (params, cases), batch_size=READINGS_CHUNK)
 
@@ -693,52 +695,62 @@ def share_readings(scn, model: SafetyModel, static, params, cases):
 READINGS_ROOM = 1.25  # a new program's room for representatives: the next chunks' counts vary
 
 
-def _room(n_first: int, n_pad: int, key_of) -> int:
+def _new_room(n_reps: int) -> int:
+    """A new program's batch for ``n_reps`` representatives: a quarter more, in whole
+    pre-pass chunks, at least two."""
+    n = -(-int(READINGS_ROOM * n_reps) // PREPASS_CHUNK) * PREPASS_CHUNK
+    return max(2 * PREPASS_CHUNK, n)
+
+
+def _room(n_reps: int, n_pad: int, key_of) -> int:
     """The smallest batch of representatives, in whole pre-pass chunks (at least two), of a
-    program already compiled for these inputs that has room for ``n_first`` (0: none)."""
+    program already compiled for these inputs that has room for ``n_reps`` and is not over
+    twice what a new one would get (0: none). ``k[5]``: a key's representatives (see
+    ``key_of`` in :func:`prepare`)."""
+    most = min(n_pad // 2, 2 * _new_room(n_reps))
     room = [k[5] for k in _COMPILED
             if isinstance(k, tuple) and len(k) > 5 and isinstance(k[5], int)
-            and k[5] >= max(n_first, 2 * PREPASS_CHUNK) and k[5] % PREPASS_CHUNK == 0
-            and k[5] <= n_pad // 2 and k == key_of(k[5])]
+            and max(n_reps, 2 * PREPASS_CHUNK) <= k[5] <= most
+            and k[5] % PREPASS_CHUNK == 0 and k == key_of(k[5])]
     return min(room, default=0)
 
 
-def _readings_bucket(n_first: int, n_pad: int, key_of) -> int:
+def _readings_bucket(n_reps: int, n_pad: int, key_of) -> int:
     """The representatives' batch for :func:`share_readings`: whole pre-pass chunks of
     :data:`PREPASS_CHUNK` (at least two), as the pre-pass runs per case (its last bits
     depend on the batch below 128 cases: docs/development.md, 2026-12-16). The smallest
     program already compiled with room for them is reused; a new one gets a quarter more
     room (:data:`READINGS_ROOM`), so that the next chunks of a Monte Carlo run, whose counts
     differ by a few per cent, fit it: one program per model and run. 0: sharing would not
-    halve the work."""
-    if n_first > n_pad // 2:
+    halve the work (more representatives than half the cases)."""
+    whole = n_pad // 2 // PREPASS_CHUNK * PREPASS_CHUNK  # at most half the cases, whole chunks
+    if n_reps > whole:
         return 0
-    room = _room(n_first, n_pad, key_of)
-    if room:
-        return room
-    n = -(-int(READINGS_ROOM * n_first) // PREPASS_CHUNK) * PREPASS_CHUNK
-    n = max(2 * PREPASS_CHUNK, n)
-    return n if n <= n_pad // 2 else 0
+    return _room(n_reps, n_pad, key_of) or min(_new_room(n_reps), whole)
 
 
 def plan_sharing(scn, model: SafetyModel, static, params, cases, share=True, key_of=None):
     """``(representatives, index, batch)`` of the pre-pass of these (padded) cases, shared
     by tracks or by readings as :func:`prepare` says, or ``(None, None, 0)``: per case.
     ``key_of(batch)``: the program's key (a program with room is reused)."""
+    if share not in (True, False, "readings"):
+        raise ValueError(f"share must be True, False or 'readings'; got {share!r}")
     n_pad = n_cases(cases)
+    readings = (model.prepass_key is not None and jax.local_device_count() == 1
+                and n_pad >= 4 * PREPASS_CHUNK)
+    if readings:  # every chunk whole: the per-case pre-pass's bits (see _readings_bucket)
+        assert n_pad % PREPASS_CHUNK == 0, n_pad
     if share != "readings":
         first, index = share_tracks(scn, model, params, cases)
         # where most tracks differ (continuous lateral speeds) sharing them saves little,
         # and the program's shape would follow the count of distinct tracks
-        if len(first) <= SHARE_MAX * n_pad:
-            n = bucket_cases(len(first))
-            if n >= 2 * PREPASS_CHUNK and key_of is not None:
-                # whole pre-pass chunks either way (the same bits): a program compiled with
-                # room will do (a Monte Carlo run's padded last chunk: no second program)
-                n = _room(len(first), n_pad, key_of) or n
+        n = bucket_cases(len(first))
+        if len(first) <= SHARE_MAX * n_pad and not (readings and n >= 2 * PREPASS_CHUNK):
             return first, index, n
-    if (model.prepass_key is not None and jax.local_device_count() == 1
-            and n_pad >= 4 * PREPASS_CHUNK):
+        # at least two whole pre-pass chunks of tracks: readings are never more, and a
+        # program with room for them is reused (a Monte Carlo run's padded last chunk);
+        # whole chunks either way, so the same bits
+    if readings:
         # the tracks differ, but the pre-pass may read them alike (the DBN's binned
         # readings): shared by key, in whole pre-pass chunks as it runs per case
         first, index = share_readings(scn, model, static, params, cases)

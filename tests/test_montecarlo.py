@@ -294,17 +294,17 @@ def test_lane_scenarios_sample_their_own_columns(tmp_path):
 
 
 def _dbn_run(out, said=None):
-    return mc.montecarlo(1400, out, progress=None if said is None else said.append, bar=False,
+    return mc.montecarlo(1650, out, progress=None if said is None else said.append, bar=False,
                          models=["DBN"],
                          chunk=600, seed=3)
 
 
 def test_a_dbn_run_makes_one_program_and_shares_its_filter_by_readings(tmp_path, monkeypatch):
-    """Three chunks (the last padded): every case its own lateral track, the filter shared
-    by binned readings, and one program for the run, said in the log."""
+    """Three chunks (the last, 450 cases, padded): every case its own lateral track, the
+    filter shared by binned readings, and one program for the run, said in the log."""
     from jaxcutin import engine
 
-    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
     plans = []
     real = engine.plan_sharing
 
@@ -318,14 +318,16 @@ def test_a_dbn_run_makes_one_program_and_shares_its_filter_by_readings(tmp_path,
     assert "programs made (compiled, or read from the cache): DBN 1 (at most one per model)" \
         in said
     assert len(plans) == 3 and all(0 < len(p[0]) < p[2] <= 512 for p in plans)
+    assert len({p[2] for p in plans}) == 1  # the last chunk in the first chunk's program
 
 
 @pytest.mark.slow
 def test_a_dbn_run_shared_by_readings_equals_one_filter_per_case(tmp_path, monkeypatch):
     from jaxcutin import engine
 
+    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
     _dbn_run(tmp_path / "shared")
-    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
     monkeypatch.setattr(engine, "plan_sharing", lambda *a, **k: (None, None, 0))
     _dbn_run(tmp_path / "alone")
     assert _files(tmp_path / "shared") == _files(tmp_path / "alone")

@@ -113,7 +113,7 @@ def _alike_readings(n=1024, distinct=40, seed=4, dtype=np.float64):
 
 @pytest.mark.parametrize("slices, dtype", [
     (0, np.float64), pytest.param(3, np.float32, marks=pytest.mark.slow)])
-def test_prepass_shared_by_readings_equals_one_per_case(slices, dtype):
+def test_prepass_shared_by_readings_equals_one_per_case(slices, dtype, monkeypatch):
     """Cases whose tracks all differ but whose readings repeat share the filter (one per
     distinct reading sequence): every output bit for bit what each case's own gives."""
     cases = _alike_readings(dtype=dtype)
@@ -123,7 +123,7 @@ def test_prepass_shared_by_readings_equals_one_per_case(slices, dtype):
     assert len(engine.share_tracks(CUT_IN, DBN, p, cases)[0]) > cases.n / 2
     first, index = engine.share_readings(CUT_IN, DBN, static, p, cases)
     assert 10 <= len(first) <= 256
-    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())  # this test's programs only
     shared = engine.prepare(CUT_IN, DBN, cases, params)()
     assert [k[5] for k in engine._COMPILED] == [256]  # 256 representatives, not 1,024 cases
     alone = engine.prepare(CUT_IN, DBN, cases, params, share=False)()
@@ -174,9 +174,13 @@ def test_readings_reuse_a_compiled_program_with_room(monkeypatch):
 
     assert engine._readings_bucket(100, 4096, key_of) == 256  # two pre-pass chunks at least
     assert engine._readings_bucket(300, 4096, key_of) == 384  # a quarter more, whole chunks
+    assert engine._readings_bucket(1900, 4096, key_of) == 2048  # at most half the cases
     assert engine._readings_bucket(1500, 2048, key_of) == 0  # would not halve the work
     engine._COMPILED[key_of(1024)] = object()
     engine._COMPILED[("other", "model", "static", False, 4096, 512, "float64")] = object()
-    assert engine._readings_bucket(100, 4096, key_of) == 1024  # one program per run
+    assert engine._readings_bucket(600, 4096, key_of) == 1024  # one program per run
     assert engine._readings_bucket(1000, 4096, key_of) == 1024
+    assert engine._readings_bucket(100, 4096, key_of) == 256  # not four times the room
     assert engine._readings_bucket(1500, 4096, key_of) == 1920
+    with pytest.raises(ValueError, match="share must be"):
+        engine.plan_sharing(CUT_IN, DBN, None, None, None, share="tracks")
