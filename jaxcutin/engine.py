@@ -636,13 +636,19 @@ def share_tracks(scn, model: SafetyModel, params, cases):
     """
     cols = [np.asarray(getattr(cases, k)) for k in scn.lateral_keys]
     cols += [np.asarray(x) for x in jax.tree.leaves(params)]  # none for None
-    bits = np.stack([x.astype(np.float64).view(np.int64) if x.dtype.kind == "f"
+    return _groups(_as_bits(cols))
+
+
+def _as_bits(cols) -> np.ndarray:
+    """Columns side by side as int64 bit patterns (floats by their float64 bits)."""
+    return np.stack([x.astype(np.float64).view(np.int64) if x.dtype.kind == "f"
                      else x.astype(np.int64) for x in cols], axis=1)
-    _, first, index = np.unique(bits, axis=0, return_index=True, return_inverse=True)
+
+
+def _groups(rows: np.ndarray):
+    """``(first, index)``: the first row of each distinct row, and every row's group."""
+    _, first, index = np.unique(rows, axis=0, return_index=True, return_inverse=True)
     return first, index.reshape(-1).astype(np.int32)
-
-
-_HASH_WEIGHTS = np.random.default_rng(20261217).integers(1, 2**32, (2, 4096), np.uint64) | 1
 
 
 READINGS_CHUNK = 1024  # cases per vmap of the pre-pass keys: their tracks stay small
@@ -652,13 +658,12 @@ READINGS_CHUNK = 1024  # cases per vmap of the pre-pass keys: their tracks stay 
 def _readings(scn, model: SafetyModel, static, params, cases):
     """Every case's :attr:`~SafetyModel.prepass_key` (``(n, loop indices)`` int32) and two
     32-bit hashes of it, random-weighted sums mod 2**32 (``(n, 2)`` uint32; equal keys,
-    equal hashes), in
-    chunks of :data:`READINGS_CHUNK` cases (the tracks are not kept)."""
+    equal hashes), in chunks of :data:`READINGS_CHUNK` cases (the tracks are not kept)."""
 
     def one(pc):
         key = model.prepass_key(pc[0], scn.lateral_track(pc[1], static)).astype(jnp.int32)
-        w = np.resize(_HASH_WEIGHTS, (2, key.shape[0])).astype(np.uint32)
-        return key, jnp.sum(key.astype(jnp.uint32)[None] * jnp.asarray(w), axis=1,
+        w = np.random.default_rng(20261217).integers(1, 2**32, (2, key.shape[0])) | 1
+        return key, jnp.sum(key.astype(jnp.uint32)[None] * jnp.asarray(w, jnp.uint32), axis=1,
                             dtype=jnp.uint32)  # mod 2**32
 
     return jax.lax.map(one, (params, cases), batch_size=READINGS_CHUNK)
@@ -672,23 +677,16 @@ def share_readings(scn, model: SafetyModel, static, params, cases):
     keys themselves, so a collision of hashes only costs an exact search."""
     keys, h = _readings(scn, model, static, params, cases)
     keys, h = np.asarray(keys), np.asarray(h).astype(np.uint64)
-    cols = [(h[:, 0] << np.uint64(32)) | h[:, 1]]
-    cols = [cols[0].view(np.int64)] + [
-        np.asarray(x).astype(np.float64).view(np.int64) if np.asarray(x).dtype.kind == "f"
-        else np.asarray(x).astype(np.int64) for x in jax.tree.leaves(params)]
-    bits = np.stack(cols, axis=1)
+    bits = _as_bits([((h[:, 0] << np.uint64(32)) | h[:, 1]).view(np.int64),
+                     *(np.asarray(x) for x in jax.tree.leaves(params))])
     if (bits[:, 1:] == bits[:1, 1:]).all():  # one parameter set (Monte Carlo, rare events)
         bits = bits[:, :1]
-    _, first, index = np.unique(bits, axis=0, return_index=True, return_inverse=True)
-    index = index.reshape(-1).astype(np.int32)
-    rep = first[index]
-    step = 8192
+    first, index = _groups(bits)
+    rep, step = first[index], 8192
     if not all(np.array_equal(keys[i:i + step], keys[rep[i:i + step]])
                for i in range(0, len(keys), step)):  # a collision of hashes: search exactly
-        rows = np.concatenate([keys, np.ascontiguousarray(bits[:, 1:]).view(np.int32)], axis=1)
-        void = rows.view(np.dtype((np.void, rows.shape[1] * rows.itemsize))).ravel()
-        _, first, index = np.unique(void, return_index=True, return_inverse=True)
-        index = index.reshape(-1).astype(np.int32)
+        first, index = _groups(np.concatenate(
+            [keys, np.ascontiguousarray(bits[:, 1:]).view(np.int32)], axis=1))
     return first, index
 
 
