@@ -203,7 +203,7 @@ def check_run_out(out, settings: dict, what: str) -> Path:
     if manifest.exists():
         have = json.loads(manifest.read_text()).get("settings", {})
         if have != settings:
-            diff = [k for k in settings if have.get(k) != settings[k]]
+            diff = [k for k in {**settings, **have} if have.get(k) != settings.get(k)]
             raise ValueError(f"--out {str(out)!r} holds a {what} run with other settings "
                              f"({', '.join(diff)} differ); nothing was overwritten: choose "
                              "another --out or rerun with the same settings to resume")

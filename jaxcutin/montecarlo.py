@@ -20,6 +20,11 @@ cut-ins as it describes them, and every case carries its exact ``log_f``.
 
 The estimate's interval is Wilson's score interval at 95 % for each model's crash
 probability (binomial: the cases are independent draws).
+
+``measures=False`` (cut-in; the CLI's ``--no-measures``) runs the scenario without its
+crash severity and criticality measures (:meth:`~jaxcutin.scenarios.base.Scenario.crash_only`):
+the chunks lack the measures' columns (``Scenario.measure_columns``), the rest is the full
+run's bit for bit, and the scans are faster.
 """
 
 from __future__ import annotations
@@ -148,9 +153,15 @@ class Run:
     def __init__(self, cases: int, seed: int = 0, models=None, chunk: int = 100_000,
                  distribution: str = "uniform", ranges: Mapping | None = None,
                  protocol: str = "jrc", params: Mapping | None = None,
-                 dtype: str = "float64", scenario: str = "cut_in"):
+                 dtype: str = "float64", scenario: str = "cut_in", measures: bool = True):
         self.scn = api.check_scenario(scenario)
         self.scenario = scenario
+        if not isinstance(measures, bool):
+            raise ValueError(f"measures must be True or False; got {measures!r}")
+        if not measures and self.scn.crash_only() is self.scn:
+            raise ValueError(f"measures: scenario {scenario} folds no crash severity or "
+                             "criticality measures to leave out (only cut_in does)")
+        self.measures = measures
         given = {k: tuple(map(float, v)) for k, v in (ranges or {}).items()}
         self.ranges = {**default_ranges(scenario), **given}
         check_args(cases, chunk, distribution, self.ranges, scenario)
@@ -183,7 +194,8 @@ class Run:
                            else None),
                 **({"distribution_file": self.dist.to_dict()} if self.dist is not None else {}),
                 "models": self.models, "protocol": self.protocol, "dtype": self.dtype,
-                "params": {n: model_params.to_dict(p) for n, p in self.params.items()}}
+                "params": {n: model_params.to_dict(p) for n, p in self.params.items()},
+                **({} if self.measures else {"measures": False})}
 
     def chunk_cases(self, index: int) -> pd.DataFrame:
         size = min(self.chunk, self.cases - index * self.chunk)
@@ -201,10 +213,15 @@ class Run:
         for name in self.models:
             # every chunk as large as the first: one compiled program per model
             execute, extra = api.prepare(self.scenario, name, frame, self.params[name],
-                                         self.dtype, self.protocol, min_cases=self.chunk)
+                                         self.dtype, self.protocol, min_cases=self.chunk,
+                                         measures=self.measures)
             out = {k: np.asarray(v) for k, v in execute().items()}
-            parts.append(self.scn.result_frame(model_registry.get(name), frame, extra, out,
-                                               self.protocol))
+            part = self.scn.result_frame(model_registry.get(name), frame, extra, out,
+                                         self.protocol)
+            if not self.measures:  # never folded: left out, not NaN that reads as a result
+                part = part.drop(columns=[c for c in self.scn.measure_columns
+                                          if c in part.columns])
+            parts.append(part)
         res = pd.concat(parts, ignore_index=True)
         res.insert(1, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))
         if log_f is not None:  # each case's exact log-density under the distribution file

@@ -189,6 +189,30 @@ def test_chunks_of_other_code_are_refused_and_dtype_objects_recorded(tmp_path):
     assert json.loads(json.dumps(run.settings()))["dtype"] == "float32"
 
 
+def test_a_run_without_the_measures_has_the_same_crashes_and_no_measure_columns(tmp_path):
+    """``measures=False`` (``--no-measures``) runs the crash-only scenario: every column it
+    keeps equals the full run's bit for bit, the measures' columns are left out (not NaN),
+    and the settings say so: a rerun with the measures into its folder is refused."""
+    full, lean = tmp_path / "full", tmp_path / "lean"
+    models = ["CC_human_driver", "DBN"]
+    est = mc.montecarlo(900, full, bar=False, models=models, chunk=600)
+    est_lean = mc.montecarlo(900, lean, bar=False, models=models, chunk=600, measures=False)
+    pd.testing.assert_frame_equal(est, est_lean)
+    a, b = pd.read_parquet(full / "chunks"), pd.read_parquet(lean / "chunks")
+    scn = jaxcutin.scenarios.get("cut_in")
+    assert set(a.columns) - set(b.columns) == set(scn.measure_columns)
+    assert list(b.columns) == [c for c in a.columns if c not in scn.measure_columns]
+    pd.testing.assert_frame_equal(a[list(b.columns)], b)
+    assert a["crash"].any() and a["impact_speed_kmh"].notna().any()  # the measures were on
+    manifest = json.loads((lean / "manifest.json").read_text())
+    assert manifest["settings"]["measures"] is False
+    assert "measures" not in json.loads((full / "manifest.json").read_text())["settings"]
+    with pytest.raises(ValueError, match="other settings .*measures"):
+        mc.montecarlo(900, lean, bar=False, models=models, chunk=600)
+    with pytest.raises(ValueError, match="measures must be True or False"):
+        mc.Run(10, measures="no")
+
+
 def test_iterator_gives_the_same_chunks(tmp_path):
     parts = list(mc.iter_chunks(1200, models=["RSS"], chunk=500))
     assert [len(p) for p in parts] == [500, 500, 200]
@@ -206,6 +230,8 @@ def test_iterator_gives_the_same_chunks(tmp_path):
     (["--cases", "10", "--ranges", "lat_vel=0"], "--ranges: lat_vel must be LOW:HIGH"),
     (["--cases", "10", "--distribution", "normal"], "--distribution must be one of uniform, grid"),
     (["--cases", "10", "--models", "FSM", "--out", "/proc/nope"], "cannot be written"),
+    (["--cases", "10", "--scenario", "cut_out", "--no-measures"],
+     "--no-measures: scenario cut_out folds no crash severity"),
 ])
 def test_bad_input_names_the_flag_before_compiling(argv, message, tmp_path, capsys,
                                                    monkeypatch):

@@ -33,6 +33,10 @@ def add_parser(sub, common) -> None:
                         "cut_in_kmh=0:150 (below the ego's), long_dist=0.5:130, lat_vel=0:2.5; "
                         "a lane scenario: its columns' valid ranges")
     m.add_argument("--protocol", default="jrc", help="jrc (default) or full")
+    m.add_argument("--no-measures", dest="measures", action="store_false",
+                   help="cut_in: leave out the crash severity and criticality measures "
+                        "(impact speed and type, THW, headway, ALongReq, TET, TIT: not in "
+                        "the chunks) for a faster run of the crash probabilities")
     m.add_argument("--coordinator", metavar="HOST:PORT",
                    help="several processes or hosts: jax.distributed's coordinator (process "
                         "0's address); with --num-processes and --process-id")
@@ -43,7 +47,8 @@ def add_parser(sub, common) -> None:
 
 
 MONTECARLO_FLAGS = {"cases": "--cases", "chunk": "--chunk", "distribution": "--distribution",
-                    "ranges": "--ranges", "protocol": "--protocol", "seed": "--seed"}
+                    "ranges": "--ranges", "protocol": "--protocol", "seed": "--seed",
+                    "measures": "--no-measures"}
 
 
 def run(a: argparse.Namespace) -> int:
@@ -57,7 +62,7 @@ def run(a: argparse.Namespace) -> int:
         params = _model_params(a, names)
         run_settings = dict(scenario=a.scenario, seed=a.seed, models=names, chunk=a.chunk,
                             distribution=a.distribution, ranges=ranges, protocol=a.protocol,
-                            params=params)
+                            params=params, measures=a.measures)
         if a.ranges and str(a.distribution).endswith(".json"):
             raise ValueError("--ranges applies to --distribution uniform; a distribution file "
                              "bounds its columns itself")

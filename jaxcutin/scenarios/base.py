@@ -99,6 +99,9 @@ class Scenario:
     protocols: tuple[str, ...] = ("jrc",)
     measures_ttc: bool = False
     result_columns: tuple[str, ...] = ()
+    # the result columns that only the crash severity and criticality measures fill
+    # (:meth:`crash_only` leaves them unfolded; a Monte Carlo run without them drops them)
+    measure_columns: tuple[str, ...] = ()
     horizon_steps: int = 0  # loop steps of one case (the trace's "of N")
     # one-case's flags for each case column
     one_case_flags: Mapping[str, str] = {}

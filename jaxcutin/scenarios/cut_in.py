@@ -459,6 +459,7 @@ class CutIn(Scenario):
         "pfs", "cfs", "peak_decel_mps2", "peak_jerk_mps3", "first_unsafe_s",
         "min_thw_s", "min_headway_m", "max_req_decel_mps2", "tet_s", "tit_s2",
     )
+    measure_columns = ("impact_type", *MEASURES_OUTPUTS)
     one_case_flags = {"ego_kmh": "--ego-speed", "cut_in_kmh": "--cut-in-speed",
                       "long_dist": "--front-distance", "lat_vel": "--lateral-speed"}
     map_axes = ("cut_in_kmh", "ego_kmh")
