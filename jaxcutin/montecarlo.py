@@ -160,7 +160,7 @@ class Run:
             raise ValueError(f"measures must be True or False; got {measures!r}")
         if not measures and self.scn.crash_only() is self.scn:
             raise ValueError(f"measures: scenario {scenario} folds no crash severity or "
-                             "criticality measures to leave out (only cut_in does)")
+                             "criticality measures to leave out")
         self.measures = measures
         given = {k: tuple(map(float, v)) for k, v in (ranges or {}).items()}
         self.ranges = {**default_ranges(scenario), **given}

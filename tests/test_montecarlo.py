@@ -189,12 +189,15 @@ def test_chunks_of_other_code_are_refused_and_dtype_objects_recorded(tmp_path):
     assert json.loads(json.dumps(run.settings()))["dtype"] == "float32"
 
 
-def test_a_run_without_the_measures_has_the_same_crashes_and_no_measure_columns(tmp_path):
+@pytest.mark.parametrize("models", [["FSM", "DBN"], pytest.param(
+    ["RSS", "CC_human_driver", "Reg157"], marks=pytest.mark.slow)])
+def test_a_run_without_the_measures_has_the_same_crashes_and_no_measure_columns(tmp_path,
+                                                                                models):
     """``measures=False`` (``--no-measures``) runs the crash-only scenario: every column it
-    keeps equals the full run's bit for bit, the measures' columns are left out (not NaN),
-    and the settings say so: a rerun with the measures into its folder is refused."""
+    keeps equals the full run's bit for bit (FSM's surrogates, the DBN's pre-pass; the other
+    baselines in the slow tier), the measures' columns are left out (not NaN), and the
+    settings say so: a rerun of the other setting into either folder is refused."""
     full, lean = tmp_path / "full", tmp_path / "lean"
-    models = ["CC_human_driver", "DBN"]
     est = mc.montecarlo(900, full, bar=False, models=models, chunk=600)
     est_lean = mc.montecarlo(900, lean, bar=False, models=models, chunk=600, measures=False)
     pd.testing.assert_frame_equal(est, est_lean)
@@ -204,11 +207,15 @@ def test_a_run_without_the_measures_has_the_same_crashes_and_no_measure_columns(
     assert list(b.columns) == [c for c in a.columns if c not in scn.measure_columns]
     pd.testing.assert_frame_equal(a[list(b.columns)], b)
     assert a["crash"].any() and a["impact_speed_kmh"].notna().any()  # the measures were on
+    if "FSM" in models:  # its surrogates compared as numbers, not as empty columns
+        assert a.loc[a["model"] == "FSM", "cfs"].notna().all()
     manifest = json.loads((lean / "manifest.json").read_text())
     assert manifest["settings"]["measures"] is False
     assert "measures" not in json.loads((full / "manifest.json").read_text())["settings"]
     with pytest.raises(ValueError, match="other settings .*measures"):
         mc.montecarlo(900, lean, bar=False, models=models, chunk=600)
+    with pytest.raises(ValueError, match="other settings .*measures"):
+        mc.montecarlo(900, full, bar=False, models=models, chunk=600, measures=False)
     with pytest.raises(ValueError, match="measures must be True or False"):
         mc.Run(10, measures="no")
 

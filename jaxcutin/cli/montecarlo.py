@@ -79,7 +79,8 @@ def run(a: argparse.Namespace) -> int:
     if a.num_processes > 1:  # before JAX's backend starts (the device count below)
         mc.start_distributed(a.coordinator, a.num_processes, a.process_id)
     _err(f"jaxcutin montecarlo: {a.cases:,} cases ({a.distribution}) in {run.n_chunks} "
-         f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}, {_devices()}")
+         f"chunks of {a.chunk:,}, models {', '.join(names)}, seed {a.seed}, "
+         f"{'' if a.measures else 'without the measures, '}{_devices()}")
     try:
         est = mc.montecarlo(a.cases, a.out, progress=_err, **run_settings)
     except io.OutInUse as e:  # started meanwhile
