@@ -384,6 +384,9 @@ def whole_commands(a) -> dict:
         mc = ["montecarlo", "--cases", str(a.montecarlo), "--models", "all", "--out", "{out}"]
         cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all"] = bench_command(
             mc, 1, trees, warm_only=True)
+        if not a.baseline:  # the opt-out beside it (a baseline may predate the flag)
+            cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all --no-measures"] = (
+                bench_command([*mc[:-2], "--no-measures", *mc[-2:]], 1, trees, warm_only=True))
     if a.tests:
         fast = ["-m", "not slow", "-n", "2", "-q", "-p", "no:cacheprovider", "tests"]
         by_tree = {}
@@ -428,7 +431,8 @@ def main() -> None:
                     help="with --commands: the same beside a checkout of the baseline, e.g. "
                          "`git worktree add --detach ../base main`")
     ap.add_argument("--montecarlo", type=int, default=0, metavar="N",
-                    help="with --commands: `montecarlo --cases N --models all`, warm cache")
+                    help="with --commands: `montecarlo --cases N --models all`, warm cache "
+                         "(without --baseline also with --no-measures)")
     ap.add_argument("--no-reproduce", action="store_true",
                     help="with --commands: leave out reproduce (about 2 minutes a checkout)")
     ap.add_argument("--tests", action="store_true",
