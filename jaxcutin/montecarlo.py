@@ -219,8 +219,7 @@ class Run:
             part = self.scn.result_frame(model_registry.get(name), frame, extra, out,
                                          self.protocol)
             if not self.measures:  # never folded: left out, not NaN that reads as a result
-                part = part.drop(columns=[c for c in self.scn.measure_columns
-                                          if c in part.columns])
+                part = part.drop(columns=list(self.scn.measure_columns), errors="ignore")
             parts.append(part)
         res = pd.concat(parts, ignore_index=True)
         res.insert(1, "case", np.tile(index * self.chunk + np.arange(n), len(self.models)))

@@ -386,7 +386,7 @@ def whole_commands(a) -> dict:
             mc, 1, trees, warm_only=True)
         if not a.baseline:  # the opt-out beside it (a baseline may predate the flag)
             cmds[f"jaxcutin montecarlo --cases {a.montecarlo:,} --models all --no-measures"] = (
-                bench_command([*mc[:-2], "--no-measures", *mc[-2:]], 1, trees, warm_only=True))
+                bench_command([*mc, "--no-measures"], 1, trees, warm_only=True))
     if a.tests:
         fast = ["-m", "not slow", "-n", "2", "-q", "-p", "no:cacheprovider", "tests"]
         by_tree = {}

@@ -184,3 +184,24 @@ def test_readings_reuse_a_compiled_program_with_room(monkeypatch):
     assert engine._readings_bucket(1500, 4096, key_of) == 1920
     with pytest.raises(ValueError, match="share must be"):
         engine.plan_sharing(CUT_IN, DBN, None, None, None, share="tracks")
+
+
+def test_tracks_shared_first_readings_where_asked():
+    """Few lateral speeds: shared by track (the grids' way); ``share="readings"`` (rare
+    events) shares by readings only, in whole pre-pass chunks, as per case."""
+    rng = np.random.default_rng(7)
+    frame = pd.DataFrame({"ego_kmh": rng.uniform(20, 140, 1024),
+                          "long_dist": rng.uniform(1, 80, 1024),
+                          "lat_vel": rng.choice(np.linspace(0.1, 2.5, 18), 1024)})
+    frame["cut_in_kmh"] = frame["ego_kmh"] * 0.5
+    cases = _leaves(frame)
+    static = CUT_IN.static(cases)
+    p = engine.broadcast_params(DBN.params_cls(), cases.n)
+    first, index, n = engine.plan_sharing(CUT_IN, DBN, static, p, cases)
+    assert (len(first), n) == (18, 32)
+    lat = frame["lat_vel"].to_numpy()
+    assert (lat[first][index] == lat).all()
+    first, index, n = engine.plan_sharing(CUT_IN, DBN, static, p, cases, share="readings")
+    assert 1 < len(first) <= 18 and n == 256
+    small = jax.tree.map(lambda x: x[:256], (p, cases))  # under two chunks' worth of room
+    assert engine.plan_sharing(CUT_IN, DBN, static, *small, share="readings")[2] == 0
