@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -104,6 +106,20 @@ def _with_protocol(cases, protocol: str):
     # the protocol is a per-case leaf, not part of the program: jrc and full share one
     # compiled program per model (only models that end cases early read it)
     return dataclasses.replace(cases, stop_ok=np.full(engine.n_cases(cases), protocol == "jrc"))
+
+
+def in_threads(fn: Callable, items: Iterable, workers: int | None = None):
+    """``fn(item)`` for every item, on up to ``workers`` threads (default: one a core),
+    yielded in the items' order as each is ready: compiling several programs side by
+    side, each its own thread (XLA compiles without holding Python's lock)."""
+    items = list(items)
+    workers = min(len(items), workers or os.cpu_count() or 1)
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxcutin-compile") as pool:
+        for future in [pool.submit(fn, item) for item in items]:
+            yield future.result()
 
 
 def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
@@ -217,20 +233,26 @@ def sweep(
 
     parts, timing = [], {n: {"compile_s": 0.0, "run_s": 0.0} for n in names}
     for draw in range(draws):
-        for name in names:
+        def one(name, draw=draw):
             t0 = time.perf_counter()
+            made = prepare(scn, chosen[name], frame, all_params[name], dtype, protocol,
+                           perception=perception, seed=seed, draw=draw)
+            return made, time.perf_counter() - t0
+
+        # exact runs compile their programs side by side (XLA's compiler releases the GIL);
+        # perception's draws share a sample between models, so they prepare in turn
+        prepared = in_threads(one, names) if perception is None else map(one, names)
+        for name, ((execute, extra), compile_s) in zip(names, prepared, strict=True):
             model = chosen[name]
-            execute, extra = prepare(scn, model, frame, all_params[name], dtype, protocol,
-                                     perception=perception, seed=seed, draw=draw)
             t1 = time.perf_counter()
             out = execute()
             out["crash"].block_until_ready()
             t2 = time.perf_counter()
-            timing[name]["compile_s"] += t1 - t0
+            timing[name]["compile_s"] += compile_s
             timing[name]["run_s"] += t2 - t1
             if progress:
                 at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
-                progress(f"{name}{at}: compiled in {t1 - t0:.2f} s, ran {len(frame):,} cases "
+                progress(f"{name}{at}: compiled in {compile_s:.2f} s, ran {len(frame):,} cases "
                          f"in {t2 - t1:.2f} s")
             res = scn.result_frame(model, frame, extra, out, protocol)
             if perception is not None:

@@ -33,6 +33,7 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import threading
 from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from functools import partial
@@ -921,7 +922,21 @@ def _export(static, leaves, in_tree, path):
 # half a second a model). It is written only from a program compiled in this process:
 # one JAX read from its own cache cannot be serialised whole (it fails when run).
 
-_CACHE_HITS = [0]
+class _PerThread(threading.local):
+    """JAX's cache hits counted per thread (programs may compile side by side, each in a
+    thread of its own: another thread's hit must not count as this one's)."""
+
+    def __init__(self):
+        self.count = 0
+
+    def __getitem__(self, i):
+        return self.count
+
+    def __setitem__(self, i, value):
+        self.count = value
+
+
+_CACHE_HITS = _PerThread()
 
 
 def _count_cache_hits(event: str, **_):

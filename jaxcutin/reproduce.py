@@ -51,14 +51,22 @@ def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
     progress(f"traces: {text(paper.PROFILE_CASE)} for every model; {text(case)} for "
              "CC_human_driver and DBN")
     cases = pd.DataFrame([paper.PROFILE_CASE, case])
+    jobs = [(model, "jrc") for model in models]
+    jobs += [(model, "full") for model in ("CC_human_driver", "DBN") if model in models]
+
+    def one(job):  # traced side by side: each its own small program
+        model, protocol = job
+        steps, _ = api.traces(model, cases if protocol == "jrc" else cases.iloc[[1]],
+                              protocol=protocol)
+        return steps.assign(model=model, protocol=protocol)
+
+    traced = dict(zip(jobs, api.in_threads(one, jobs), strict=True))
     profiles, speed = [], []
     for model in models:
-        steps, _ = api.traces(model, cases)
-        steps = steps.assign(model=model, protocol="jrc")
+        steps = traced[model, "jrc"]
         profiles.append(steps[steps["case"] == 0])
-        if model in ("CC_human_driver", "DBN"):
-            full, _ = api.traces(model, cases.iloc[[1]], protocol="full")
-            speed += [steps[steps["case"] == 1], full.assign(model=model, protocol="full")]
+        if (model, "full") in traced:
+            speed += [steps[steps["case"] == 1], traced[model, "full"]]
     return Runs(results, pd.concat(profiles, ignore_index=True), case,
                 pd.concat(speed, ignore_index=True))
 

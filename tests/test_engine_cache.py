@@ -170,3 +170,42 @@ def test_an_executable_that_cannot_run_is_removed_and_rebuilt(cache, monkeypatch
     engine._COMPILED.clear()
     _equal(good, _run())  # its first run fails: removed, rebuilt
     assert not exe.exists()
+
+
+def test_cache_hits_are_counted_per_thread():
+    """Programs compile side by side (api.in_threads), each deciding by JAX's cache hits
+    in its own thread whether it compiled its program and may keep it: a hit in another
+    thread is not one of this thread's."""
+    import threading
+
+    hit = "/jax/compilation_cache/cache_hits"
+    before = engine._CACHE_HITS[0]
+    other = threading.Thread(target=lambda: [engine._count_cache_hits(hit) for _ in range(3)])
+    other.start()
+    other.join()
+    assert engine._CACHE_HITS[0] == before
+    engine._count_cache_hits(hit)
+    engine._count_cache_hits("/jax/compilation_cache/cache_misses")
+    assert engine._CACHE_HITS[0] == before + 1
+
+
+def test_in_threads_keeps_the_order_and_raises_what_a_job_raises():
+    import threading
+    import time
+
+    def job(i):
+        time.sleep(0.05 * (3 - i))  # the first job finishes last
+        return i, threading.current_thread().name
+
+    out = list(api.in_threads(job, range(4), workers=2))
+    assert [i for i, _ in out] == [0, 1, 2, 3]
+    assert all(name.startswith("jaxcutin-compile") for _, name in out)
+    assert [i for i, _ in api.in_threads(job, range(3), workers=1)] == [0, 1, 2]
+
+    def fails(i):
+        if i == 1:
+            raise ValueError("job 1")
+        return i
+
+    with pytest.raises(ValueError, match="job 1"):
+        list(api.in_threads(fails, range(3), workers=2))
