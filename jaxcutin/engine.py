@@ -895,13 +895,37 @@ def _export_path(static, leaves, in_tree):
     return Path(folder) / "programs" / name
 
 
-def _load_exported(path):
+def _read(path) -> bytes | None:
+    try:
+        return path.read_bytes()
+    except OSError:
+        return None
+
+
+def _deserialize(data: bytes | None):
     from jax import export
 
     try:
-        return export.deserialize(bytearray(path.read_bytes()))
+        return export.deserialize(bytearray(data))
     except Exception:  # missing, damaged or foreign: traced anew (and written over)
         return None
+
+
+def _load_exported(path):
+    return _deserialize(_read(path))
+
+
+def _without_source_lines():
+    """Trace with no Python frames in the program's locations (names only): an export is
+    then the same bytes from any caller and after edits that move lines, which is what
+    names its kept executable (:func:`_executable_path`). XLA's code does not depend on
+    locations; a dump of an exported program names operations, not lines."""
+    try:
+        from jax._src import config as jax_config
+
+        return jax_config.traceback_in_locations_limit(0)
+    except Exception:  # pragma: no cover - private API moved: exported with lines
+        return contextlib.nullcontext()
 
 
 def _export(static, leaves, in_tree, path):
@@ -910,11 +934,13 @@ def _export(static, leaves, in_tree, path):
     def flat(*xs):
         return _run(*static, *jax.tree.unflatten(in_tree, xs))
 
-    exp = export.export(jax.jit(flat))(
-        *[jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves])
+    with _without_source_lines():
+        exp = export.export(jax.jit(flat))(
+            *[jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves])
+    data = bytes(exp.serialize())
     with contextlib.suppress(OSError):  # a read-only cache: the program still runs
-        _write_whole(path, exp.serialize())
-    return exp
+        _write_whole(path, data)
+    return exp, data
 
 
 # The compiled program itself is kept beside its export (``.xla``, keyed also by this
@@ -964,8 +990,13 @@ def _host() -> str:
                  dev.client.platform_version))
 
 
-def _executable_path(path):
-    return path.with_name(f"{path.stem}-{hashlib.sha256(_host().encode()).hexdigest()[:16]}.xla")
+def _executable_path(path, data: bytes):
+    """Where the compiled program of the export ``data`` (read from ``path``) is kept: named
+    by the program itself and this host, not by the export's key, so that a change of the
+    package that leaves a program as it was (the key holds the code's hash: the program is
+    exported again, and JAX's cache then holds its compiled form, which cannot be kept)
+    finds its executable again."""
+    return path.with_name(f"{hashlib.sha256(data + _host().encode()).hexdigest()[:32]}.xla")
 
 
 def _load_executable(path):
@@ -1032,15 +1063,21 @@ def _compile(static, args):
     path = _export_path(static, leaves, in_tree)
     if path is None:
         return _run.lower(*static, *args).compile()
-    exe = _executable_path(path)
+    data, exp = _read(path), None
+    if data is None:  # not exported yet: traced now (its executable may be kept all the same)
+        exp, data = _export(static, leaves, in_tree, path)
+    exe = _executable_path(path, data)
 
     def from_export(keep: bool):
-        exp = _load_exported(path) or _export(static, leaves, in_tree, path)
+        got, at = exp or _deserialize(data), exe
+        if got is None:  # a damaged export: traced anew
+            got, again = _export(static, leaves, in_tree, path)
+            at = _executable_path(path, again)
         _listen_for_cache_hits()
         hits = _CACHE_HITS[0]
-        compiled = jax.jit(exp.call).lower(*leaves).compile()
+        compiled = jax.jit(got.call).lower(*leaves).compile()
         if keep and _CACHE_HITS[0] == hits:  # compiled here, not read from JAX's cache
-            _save_executable(exe, compiled)
+            _save_executable(at, compiled)
         return compiled
 
     compiled = _load_executable(exe)

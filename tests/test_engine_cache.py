@@ -130,11 +130,27 @@ def test_the_kept_executable_gives_the_traced_ones_outputs(cache, monkeypatch, m
     (exe,) = cache.glob("*.xla")
     assert exe.stat().st_mode & 0o777 == 0o666 & ~umask()
     engine._COMPILED.clear()
-    monkeypatch.setattr(engine, "_load_exported", _fail)
+    monkeypatch.setattr(engine, "_deserialize", _fail)
     monkeypatch.setattr(engine, "_export", _fail)
     again = _run(model)
     _equal(traced, first)
     _equal(traced, again)
+
+
+def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, monkeypatch):
+    """The export's key holds the package's code hash, so a change of any file exports
+    the program again, and JAX's cache then holds its compiled form, which cannot be kept:
+    the executable is named by the exported program itself, and found again."""
+    good = _run()
+    (exe,) = cache.glob("*.xla")
+    engine._COMPILED.clear()
+    monkeypatch.setattr(engine, "_code_hash", lambda: "another version")
+    loaded = []
+    real = engine._load_executable
+    monkeypatch.setattr(engine, "_load_executable", lambda p: loaded.append(p) or real(p))
+    _equal(good, _run())
+    assert len(list(cache.glob("*.jaxexport"))) == 2  # exported again under its new key
+    assert list(cache.glob("*.xla")) == [exe] and loaded == [exe]
 
 
 def test_a_damaged_executable_is_removed_and_one_from_jaxs_cache_not_kept(cache):
