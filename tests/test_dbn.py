@@ -99,6 +99,7 @@ def test_p_le_is_differentiable_in_the_sigmoid_constants():
     samples = calibrate.label_samples(lat_vels=(0.3, 0.9, 1.5))
     base = dbn.DBNParams()
 
+    @jax.jit  # one program for the nine evaluations
     def mean_p(x):
         p = dataclasses.replace(base, s_v=x[0], m_v=x[1], s_o=x[2], m_o=x[3])
         return calibrate.p_le(samples, p).mean()

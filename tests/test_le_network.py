@@ -16,8 +16,14 @@ SMALL = le.LEGrid(dy0=(-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3), v=(-1.5, -0.75, 0.
 PARAMS = le.LEParams(dy0_sigma_m=0.08, v_sigma_mps=0.4, v_process_sigma_mps=0.6)
 
 
+def tables(params, grid):
+    """The DBN's tables (host_cpts, bit for bit the eager cpts: tested below), as JAX
+    arrays: eager cpts compiles about 90 small programs in every module that calls it."""
+    return jax.tree.map(jax.numpy.asarray, le.host_cpts(params, grid))
+
+
 def small_cpts():
-    return jax.tree.map(np.asarray, le.cpts(PARAMS, SMALL))
+    return jax.tree.map(np.asarray, tables(PARAMS, SMALL))
 
 
 def random_evidence(rng, n):
@@ -41,7 +47,7 @@ def brute_force(c, e_dy0, e_v):
 
 
 def test_cpts_are_distributions_and_moves_are_by_hand():
-    c = jax.tree.map(np.asarray, le.cpts(le.LEParams(), le.LEGrid()))
+    c = jax.tree.map(np.asarray, tables(le.LEParams(), le.LEGrid()))
     for table in (c.dy0_mess, c.v_mess, c.v_walk):
         np.testing.assert_allclose(table.sum(axis=1), 1, atol=1e-12)
     np.testing.assert_allclose(c.dy0_move.sum(axis=2), 1, atol=1e-12)
@@ -78,7 +84,7 @@ def test_host_tables_equal_the_eager_ones_bit_for_bit(grid, params):
 
 def test_le_cpd_is_the_paper_sigmoid():
     grid = le.LEGrid()
-    c = le.cpts(le.LEParams(), grid)
+    c = tables(le.LEParams(), grid)
     v, d = -0.8, 0.3
     p1 = 0.062 / (0.062 + np.exp(8.945 * v))
     p2 = 3.386 / (3.386 + np.exp(7.313 * d))
@@ -90,7 +96,7 @@ def test_filter_equals_brute_force(seed):
     rng = np.random.default_rng(seed)
     e_dy0, e_v = random_evidence(rng, 3)
     c = small_cpts()
-    beliefs, p_le = le.filter_sequence(le.cpts(PARAMS, SMALL), e_dy0, e_v)
+    beliefs, p_le = le.filter_sequence(tables(PARAMS, SMALL), e_dy0, e_v)
     exact = brute_force(c, e_dy0, e_v)
     np.testing.assert_allclose(np.asarray(beliefs[-1]), exact, rtol=0, atol=1e-12)
     assert float(p_le[-1]) == pytest.approx(float((exact * c.le).sum()), abs=1e-12)
@@ -131,7 +137,7 @@ def test_filter_equals_pgmpy_forward_inference():
     for t in range(3):
         evidence[("DM", t)] = int(e_dy0[t])
         evidence[("VM", t)] = int(e_v[t])
-    _, p_le = le.filter_sequence(le.cpts(PARAMS, SMALL), e_dy0, e_v)
+    _, p_le = le.filter_sequence(tables(PARAMS, SMALL), e_dy0, e_v)
     inf = DBNInference(net)
     for t in range(3):
         ev = {k: v for k, v in evidence.items() if k[1] <= t}
@@ -143,6 +149,7 @@ def test_gradients_flow_through_the_sigmoid():
     e_dy0 = le.evidence_index(np.array([1.2, 1.0, 0.8, 0.6]), le.LEGrid().dy0_mess)
     e_v = le.evidence_index(np.array([-1.2, -1.2, -1.3, -1.3]), le.LEGrid().v_mess)
 
+    @jax.jit  # one program for the three evaluations
     def p_last(s_v):
         p = le.LEParams(s_v=s_v)
         return le.filter_sequence(le.cpts(p, le.LEGrid()), e_dy0, e_v)[1][-1]
@@ -157,7 +164,7 @@ def test_gradients_flow_through_the_sigmoid():
 def test_moving_window_filter_equals_dense_filter(seed):
     """Exact, not approximate: the window always covers the likelihood's support."""
     grid = le.LEGrid()
-    c = le.cpts(le.LEParams(), grid)
+    c = tables(le.LEParams(), grid)
     s = le.support(jax.tree.map(np.asarray, c))
     assert (s.dy0_size, s.v_size) == (12, 3)  # 36 of the 1,025 joint states
     rng = np.random.default_rng(seed)
@@ -181,7 +188,7 @@ def test_sigmoid_factors_and_window_le_equal_the_table():
     """The DBN's per-case factors give the same P(LE) as the CPD table."""
     grid = le.LEGrid()
     p = le.LEParams(s_v=0.08, m_v=7.0, s_o=2.5, m_o=6.0)
-    c = le.cpts(p, grid)
+    c = tables(p, grid)
     s = le.support(jax.tree.map(np.asarray, c))
     rng = np.random.default_rng(4)
     e_dy0 = rng.integers(0, len(grid.dy0_mess), 40)
@@ -195,7 +202,7 @@ def test_sigmoid_factors_and_window_le_equal_the_table():
 def test_sliding_filter_equals_dense_filter_on_the_last_k_slices(k):
     """The paper's K-slice network: P(LE) from the last K readings only, from the prior."""
     grid = le.LEGrid()
-    c = le.cpts(le.LEParams(), grid)
+    c = tables(le.LEParams(), grid)
     s = le.support(jax.tree.map(np.asarray, c))
     rng = np.random.default_rng(k)
     n = 30
@@ -223,11 +230,11 @@ def test_batched_filter_is_the_window_filter_bit_for_bit(dtype):
 
     grid = le.LEGrid()
     p = le.LEParams()
-    c = jax.tree.map(np.asarray, le.cpts(p, grid))
+    c = jax.tree.map(np.asarray, tables(p, grid))
     s = le.support(c)
     t = batched.fast_tables(c, s, grid)
     assert t is not None
-    assert batched.fast_tables(jax.tree.map(np.asarray, le.cpts(PARAMS, SMALL)),
+    assert batched.fast_tables(jax.tree.map(np.asarray, tables(PARAMS, SMALL)),
                                le.support(small_cpts()), SMALL) is None
     cd = jax.tree.map(lambda a: jax.numpy.asarray(a.astype(dtype) if a.dtype.kind == "f" else a),
                       c)

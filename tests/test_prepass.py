@@ -38,8 +38,9 @@ def test_lateral_track_is_what_the_model_observes_bit_for_bit():
     cases = _leaves(_cases())
     static = CUT_IN.static(cases)
     params = engine.broadcast_params(DBN.params_cls(), cases.n)
-    _, rows = jax.vmap(partial(engine.simulate_case, CUT_IN, DBN, static, True))(params, cases)
-    track = jax.vmap(lambda c: CUT_IN.lateral_track(c, static))(cases)
+    _, rows = jax.jit(jax.vmap(partial(engine.simulate_case, CUT_IN, DBN, static, True)))(
+        params, cases)
+    track = jax.jit(jax.vmap(lambda c: CUT_IN.lateral_track(c, static)))(cases)
     valid = np.asarray(rows["valid"])
     assert valid.sum() > 100 * cases.n
     for got, want in ((track.y_m, rows["cut_y_m"]), (track.vy_mps, rows["cut_vy_mps"])):

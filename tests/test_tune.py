@@ -24,6 +24,7 @@ def test_label_loss_gradient_equals_finite_differences(samples):
     base = dbn.DBNParams()
     x0 = np.asarray(tune._to_x(base))
 
+    @jax.jit  # one program for the nine evaluations (eager, each traced and compiled anew)
     def loss(x):
         return tune.label_loss(tune._from_x(x, base), samples)
 
