@@ -245,8 +245,7 @@ def sweep(
         for name, ((execute, extra), compile_s) in zip(names, prepared, strict=True):
             model = chosen[name]
             t1 = time.perf_counter()
-            out = execute()
-            out["crash"].block_until_ready()
+            out = execute()  # host arrays: the run has finished
             t2 = time.perf_counter()
             timing[name]["compile_s"] += compile_s
             timing[name]["run_s"] += t2 - t1

@@ -780,7 +780,8 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     share one compiled program (a Monte Carlo run's last chunk, bisection steps).
     ``perception``: the perceived watched vehicle of these cases (:func:`perceive`;
     None: the model reads the exact state); a pre-pass then reads each case's perceived
-    track. The function returns the outcome arrays (a dict of ``(n,)``) for the real cases only,
+    track. The function returns the outcome arrays (a dict of ``(n,)`` NumPy arrays, read-only
+    views of the results) for the real cases only,
     and with ``trace`` also the rows (a dict of ``(n, steps)``).
     """
     params = model.params_cls() if params is None else params
@@ -818,8 +819,9 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
         fn = _COMPILED[key] = _compile(static, (p, c, shared, q))
         PROGRAMS[model.name] += 1
 
-    def execute():
-        return jax.tree.map(lambda x: x[:n], fn(p, c, shared, q))
+    def execute():  # the real cases, sliced on the host: views of the CPU buffers (a
+        # device array's slice compiles a program per shape: 280 in the fast tier)
+        return jax.tree.map(lambda x: np.asarray(x)[:n], fn(p, c, shared, q))
 
     return execute
 

@@ -87,7 +87,7 @@ def bench_models(models, dtype: str, runs: int, speed_range: str = "all",
             execute = engine.prepare(scn, m, cases, p, share=share)
             compile_s = time.perf_counter() - t0
             steps = scn.n_steps(scn.static(cases))
-            med, low = _median_time(lambda ex=execute: ex()["crash"].block_until_ready(), runs)
+            med, low = _median_time(lambda ex=execute: ex(), runs)
             n = cases.n
             rows.append({"model": name if share else f"{name}, no shared tracks",
                          "cases": n, "steps": steps, "compile_s": compile_s,

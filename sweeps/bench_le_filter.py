@@ -80,7 +80,7 @@ def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
         t0 = time.perf_counter()
         execute = engine.prepare(scn, m, cases, m.params_cls(), share=False)
         compile_s = time.perf_counter() - t0
-        run_s = median_s(lambda ex=execute: ex()["crash"].block_until_ready(), runs)
+        run_s = median_s(lambda ex=execute: ex(), runs)
         label = name if m.prepass is None else f"{name}, no shared tracks"
         rows.append({"what": label, "compile_s": compile_s, "run_s": run_s,
                      "ns": 1e9 * run_s / (n * steps)})
@@ -92,8 +92,8 @@ def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
             p = engine.broadcast_params(m.params_cls(), n)
             distinct = len(engine.share_readings(scn, m, static, p, cases)[0])
             # prepare in the time: the readings' keys and their search are per-run work
-            run_s = median_s(lambda s=scn, m=m, c=cases: engine.prepare(s, m, c, m.params_cls())()[
-                "crash"].block_until_ready(), runs)
+            run_s = median_s(lambda s=scn, m=m, c=cases: engine.prepare(s, m, c, m.params_cls())(),
+                runs)
             rows.append({"what": f"{name}, shared readings ({distinct:,} distinct; prepare "
                                  "timed)", "compile_s": compile_s, "run_s": run_s,
                          "ns": 1e9 * run_s / (n * steps)})
