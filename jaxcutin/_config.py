@@ -31,7 +31,10 @@ import warnings
 from pathlib import Path
 
 ISA_FLAG = "--xla_cpu_max_isa=AVX"
-CACHE_MIN_COMPILE_S = 0.2  # programs that compile faster than this are not worth a file
+# every program is kept: a tiny one (an eager operation) takes 40-80 ms to compile and
+# about 12 ms to read back (2-core AMD EPYC, 2026-12-24); the fast tier compiled 1,240
+# such programs per warm run when only those over 0.2 s were kept
+CACHE_MIN_COMPILE_S = 0.0
 
 
 def configure_xla_flags() -> None:
