@@ -994,11 +994,18 @@ def _host() -> str:
 
 def _executable_path(path, data: bytes):
     """Where the compiled program of the export ``data`` (read from ``path``) is kept: named
-    by the program itself and this host, not by the export's key, so that a change of the
-    package that leaves a program as it was (the key holds the code's hash: the program is
-    exported again, and JAX's cache then holds its compiled form, which cannot be kept)
-    finds its executable again."""
-    return path.with_name(f"{hashlib.sha256(data + _host().encode()).hexdigest()[:32]}.xla")
+    by the program itself and how it is built here (this host, JAX's and XLA's versions,
+    ``XLA_FLAGS``, x64), not by the export's key, so that a change of the package that
+    leaves a program as it was (the key holds the code's hash: the program is exported
+    again, and JAX's cache then holds its compiled form, which cannot be kept) finds its
+    executable again."""
+    import os
+
+    import jaxlib
+
+    built = repr((_host(), jax.__version__, jaxlib.__version__, os.environ.get("XLA_FLAGS", ""),
+                  jax.config.jax_enable_x64))  # what the export's bytes do not say
+    return path.with_name(f"{hashlib.sha256(data + built.encode()).hexdigest()[:32]}.xla")
 
 
 def _load_executable(path):
