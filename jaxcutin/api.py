@@ -113,13 +113,27 @@ def in_threads(fn: Callable, items: Iterable, workers: int | None = None):
     yielded in the items' order as each is ready: compiling several programs side by
     side, each its own thread (XLA compiles without holding Python's lock)."""
     items = list(items)
-    workers = min(len(items), workers or os.cpu_count() or 1)
+    workers = min(len(items), workers or _cores())
     if workers <= 1:
         yield from map(fn, items)
         return
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxcutin-compile") as pool:
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxcutin-compile")
+    try:
         for future in [pool.submit(fn, item) for item in items]:
             yield future.result()
+    except BaseException:  # a job failed, the caller stopped or Ctrl-C: start no more jobs
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _cores() -> int:
+    """The cores this process may run on (its affinity, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",

@@ -538,18 +538,54 @@ def broadcast_params(params, n: int, dtype=np.float64):
 
 class _Programs(OrderedDict):
     """The compiled programs of this process, the most recently used last; at most
-    :data:`MAX_PROGRAMS` are kept (each holds its executable's memory)."""
+    :data:`MAX_PROGRAMS` are kept (each holds its executable's memory). Safe to use from
+    several threads (programs are prepared side by side: :func:`jaxcutin.api.in_threads`),
+    and a program is made once: a thread that needs one another thread is making waits
+    for it (:meth:`get_or_make`)."""
+
+    def __init__(self):
+        super().__init__()
+        self.lock = threading.RLock()
+        self._making: dict = {}  # key: the lock held while its program is made
 
     def get(self, key, default=None):
-        fn = super().get(key, default)
-        if fn is not None:
-            self.move_to_end(key)
-        return fn
+        with self.lock:
+            fn = super().get(key, default)
+            if fn is not None:
+                self.move_to_end(key)
+            return fn
 
     def __setitem__(self, key, fn):
-        super().__setitem__(key, fn)
-        while len(self) > MAX_PROGRAMS:
-            self.popitem(last=False)
+        with self.lock:
+            super().__setitem__(key, fn)
+            while len(self) > MAX_PROGRAMS:
+                self.popitem(last=False)
+
+    def keys_now(self) -> list:
+        """The keys, as a list taken under the lock (another thread may add one)."""
+        with self.lock:
+            return list(self)
+
+    def get_or_make(self, key, make) -> tuple[Any, bool]:
+        """``(program, made)``: the program of ``key``, made by ``make()`` where there is
+        none (``made``); one thread makes it, others that need it meanwhile wait."""
+        fn = self.get(key)
+        if fn is not None:
+            return fn, False
+        with self.lock:
+            making = self._making.setdefault(key, threading.Lock())
+        try:
+            with making:
+                fn = self.get(key)
+                if fn is not None:  # made by the thread this one waited for
+                    return fn, False
+                fn = make()
+                self[key] = fn
+                return fn, True
+        finally:
+            with self.lock:
+                if self._making.get(key) is making:
+                    del self._making[key]
 
 
 MAX_PROGRAMS = 32
@@ -707,7 +743,7 @@ def _room(n_reps: int, n_pad: int, key_of) -> int:
     twice what a new one would get (0: none). ``k[5]``: a key's representatives (see
     ``key_of`` in :func:`prepare`)."""
     most = min(n_pad // 2, 2 * _new_room(n_reps))
-    room = [k[5] for k in _COMPILED
+    room = [k[5] for k in _COMPILED.keys_now()
             if isinstance(k, tuple) and len(k) > 5 and isinstance(k[5], int)
             and max(n_reps, 2 * PREPASS_CHUNK) <= k[5] <= most
             and k[5] % PREPASS_CHUNK == 0 and k == key_of(k[5])]
@@ -814,10 +850,10 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
         if shared is not None:
             shared = (*replicate(shared[:2]), shard_cases(shared[2]))
     key = key_of(n_shared)
-    fn = _COMPILED.get(key)
-    if fn is None:
-        fn = _COMPILED[key] = _compile(static, (p, c, shared, q))
-        PROGRAMS[model.name] += 1
+    fn, made = _COMPILED.get_or_make(key, lambda: _compile(static, (p, c, shared, q)))
+    if made:
+        with _COMPILED.lock:
+            PROGRAMS[model.name] += 1
 
     def execute():  # the real cases, sliced on the host: views of the CPU buffers (a
         # device array's slice compiles a program per shape: 280 in the fast tier)

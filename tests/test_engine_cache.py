@@ -225,3 +225,60 @@ def test_in_threads_keeps_the_order_and_raises_what_a_job_raises():
 
     with pytest.raises(ValueError, match="job 1"):
         list(api.in_threads(fails, range(3), workers=2))
+
+
+def test_in_threads_starts_no_more_jobs_once_one_failed():
+    import time
+
+    started = []
+
+    def job(i):
+        started.append(i)
+        if i == 0:
+            raise ValueError("job 0")
+        time.sleep(0.2)
+        return i
+
+    with pytest.raises(ValueError, match="job 0"):
+        list(api.in_threads(job, range(8), workers=2))
+    assert len(started) <= 3  # job 1, maybe job 2 as job 0 ended: the rest cancelled
+
+
+def test_a_program_is_made_once_when_threads_need_it_at_once():
+    """Two threads preparing the same program (reproduce's jrc and full traces) compile it
+    once; the second waits for the first."""
+    import threading
+    import time
+
+    programs, made = engine._Programs(), []
+
+    def make():
+        made.append(threading.current_thread().name)
+        time.sleep(0.2)
+        return object()
+
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(programs.get_or_make("k", make)))
+               for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(made) == 1
+    assert len({id(fn) for fn, _ in got}) == 1 and sorted(m for _, m in got) == [False, False,
+                                                                               True]
+    assert programs.get_or_make("k", make) == (got[0][0], False) and len(made) == 1
+
+
+def test_a_kept_executable_is_named_by_how_it_is_built(tmp_path, monkeypatch):
+    """The exported program's bytes do not hold XLA_FLAGS nor JAX's version: the kept
+    executable's name does, so that a run with other flags does not load one built
+    without them."""
+    path, data = tmp_path / "x.jaxexport", b"the same program"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX")
+    a = engine._executable_path(path, data)
+    assert engine._executable_path(path, data) == a
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert engine._executable_path(path, data) != a
+    monkeypatch.setattr(engine.jax, "__version__", "0.0.0")
+    assert engine._executable_path(path, data) not in (a, engine._executable_path(path, b"x"))

@@ -68,6 +68,7 @@ def test_cpts_are_distributions_and_moves_are_by_hand():
     (le.LEGrid(), le.LEParams()),
     (le.LEGrid(), le.LEParams(s_v=0.1, m_v=7.0, dy0_sigma_m=0.013, v_sigma_mps=0.37,
                               v_process_sigma_mps=0.0041)),
+    (le.LEGrid(), le.LEParams(s_v=0.08, m_v=7.0, s_o=2.5, m_o=6.0)),  # as the sigmoid test
     (SMALL, PARAMS),
 ])
 def test_host_tables_equal_the_eager_ones_bit_for_bit(grid, params):
