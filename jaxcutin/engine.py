@@ -986,26 +986,19 @@ def _export(static, leaves, in_tree, path):
 # half a second a model). It is written only from a program compiled in this process:
 # one JAX read from its own cache cannot be serialised whole (it fails when run).
 
-class _PerThread(threading.local):
+class _CacheHits(threading.local):
     """JAX's cache hits counted per thread (programs may compile side by side, each in a
     thread of its own: another thread's hit must not count as this one's)."""
 
-    def __init__(self):
-        self.count = 0
-
-    def __getitem__(self, i):
-        return self.count
-
-    def __setitem__(self, i, value):
-        self.count = value
+    count = 0  # each thread's own once it counts
 
 
-_CACHE_HITS = _PerThread()
+_CACHE_HITS = _CacheHits()
 
 
 def _count_cache_hits(event: str, **_):
     if event == "/jax/compilation_cache/cache_hits":
-        _CACHE_HITS[0] += 1
+        _CACHE_HITS.count += 1
 
 
 @functools.cache
@@ -1119,9 +1112,9 @@ def _compile(static, args):
             got, again = _export(static, leaves, in_tree, path)
             at = _executable_path(path, again)
         _listen_for_cache_hits()
-        hits = _CACHE_HITS[0]
+        hits = _CACHE_HITS.count
         compiled = jax.jit(got.call).lower(*leaves).compile()
-        if keep and _CACHE_HITS[0] == hits:  # compiled here, not read from JAX's cache
+        if keep and _CACHE_HITS.count == hits:  # compiled here, not read from JAX's cache
             _save_executable(at, compiled)
         return compiled
 

@@ -176,11 +176,10 @@ def test_an_executable_that_cannot_run_is_removed_and_rebuilt(cache, monkeypatch
     (exe,) = cache.glob("*.xla")
     exe.unlink()
     engine._COMPILED.clear()
-    class Unseen(list):
-        def __setitem__(self, i, v):  # the listener's count never moves
-            pass
+    class Unseen:
+        count = property(lambda self: 0, lambda self, v: None)  # the count never moves
 
-    monkeypatch.setattr(engine, "_CACHE_HITS", Unseen([0]))
+    monkeypatch.setattr(engine, "_CACHE_HITS", Unseen())
     _equal(good, _run())  # a JAX cache hit, kept as though compiled here
     assert exe.exists()
     engine._COMPILED.clear()
@@ -195,14 +194,14 @@ def test_cache_hits_are_counted_per_thread():
     import threading
 
     hit = "/jax/compilation_cache/cache_hits"
-    before = engine._CACHE_HITS[0]
+    before = engine._CACHE_HITS.count
     other = threading.Thread(target=lambda: [engine._count_cache_hits(hit) for _ in range(3)])
     other.start()
     other.join()
-    assert engine._CACHE_HITS[0] == before
+    assert engine._CACHE_HITS.count == before
     engine._count_cache_hits(hit)
     engine._count_cache_hits("/jax/compilation_cache/cache_misses")
-    assert engine._CACHE_HITS[0] == before + 1
+    assert engine._CACHE_HITS.count == before + 1
 
 
 def test_in_threads_keeps_the_order_and_raises_what_a_job_raises():
