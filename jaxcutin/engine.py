@@ -48,6 +48,16 @@ from . import perception as percep
 from .models.base import Check, Obs, SafetyModel, overlap
 
 UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
+# Batches of at most this many (padded) cases, traces among them, loop one step per
+# iteration: XLA compiles their programs 20 to 35 % faster, they run for milliseconds,
+# and the results are the same bits (the steps' arithmetic is the same; 2026-12-24,
+# docs/development.md). Larger batches run 0 to 27 % slower unrolled once (both grids).
+SMALL_BATCH = 1024
+
+
+def unroll_for(n_pad: int) -> int:
+    """Main-phase steps per loop iteration for a batch of ``n_pad`` (padded) cases."""
+    return 1 if n_pad <= SMALL_BATCH else UNROLL
 
 
 class Scene(NamedTuple):
@@ -242,13 +252,14 @@ def initial_carry(scn, model: SafetyModel, static, params, c):
 
 
 def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None,
-                  q=None):
+                  q=None, unroll: int = UNROLL):
     """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
 
     A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
     ``pre_at`` the pre-pass runs here, on this case's own lateral track (as perceived,
     with perception). ``q``: this case's :class:`~jaxcutin.perception.Sample` (the
-    watched vehicle as the model perceives it; None: the exact state).
+    watched vehicle as the model perceives it; None: the exact state). ``unroll``: the
+    main phase's steps per loop iteration (:func:`unroll_for`; the same results).
     """
     if model.prepass is not None and pre_at is None:
         track = scn.lateral_track(c, static)
@@ -294,7 +305,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
     final, rows_main = jax.lax.scan(
         main_body, carry,
         (jnp.arange(n_lead, n_steps), None if q is None else seen_xs(q.main, q.delay_main)),
-        unroll=UNROLL)
+        unroll=unroll)
     rows.append(rows_main)
     out = {
         "crash": final.crash, "cfs": final.cfs, "pfs": final.pfs,
@@ -485,10 +496,10 @@ def prepasses(scn, model: SafetyModel, static, params, cases, q=None):
     return jax.vmap(one)(params, cases, lat)
 
 
-def with_prepass(scn, model: SafetyModel, static, trace: bool, pre):
+def with_prepass(scn, model: SafetyModel, static, trace: bool, pre, unroll: int = UNROLL):
     """``one(params, (case, index, q))``: :func:`simulate_case` reading its pre-pass from
     row ``index`` of ``pre`` (:func:`prepasses`; ``q``: the case's perception sample)."""
-    sim = partial(simulate_case, scn, model, static, trace)
+    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll)
 
     def one(p, ci):
         c, i, *q = ci
@@ -498,10 +509,12 @@ def with_prepass(scn, model: SafetyModel, static, trace: bool, pre):
     return one
 
 
-def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared):
+def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared,
+                        unroll: int = UNROLL):
     """:func:`with_prepass` for the pre-pass of ``shared = (params, cases)``, the
     representative cases of the distinct exact tracks, computed once here."""
-    return with_prepass(scn, model, static, trace, prepasses(scn, model, static, *shared))
+    return with_prepass(scn, model, static, trace, prepasses(scn, model, static, *shared),
+                        unroll)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
@@ -512,15 +525,16 @@ def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=Non
     pre-pass that cannot be shared (``share=False``, perception) runs per case, in chunks,
     before the loop."""
     axes = (0, 0, None if q is None else percep.Sample.case_axes())
+    unroll = unroll_for(n_cases(params))
     if shared is not None:
-        one = with_shared_prepass(scn, model, static, trace, shared[:2])
+        one = with_shared_prepass(scn, model, static, trace, shared[:2], unroll)
         return batched(one, model, params, (cases, shared[2], q), axes)
     if model.prepass is not None:
         pre = prepasses(scn, model, static, params, cases, q)
         index = jnp.arange(n_cases(params), dtype=jnp.int32)
-        one = with_prepass(scn, model, static, trace, pre)
+        one = with_prepass(scn, model, static, trace, pre, unroll)
         return batched(one, model, params, (cases, index, q), axes)
-    sim = partial(simulate_case, scn, model, static, trace)
+    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll)
     if q is None:
         return batched(sim, model, params, cases)
     return batched(lambda p, cq: sim(p, cq[0], q=cq[1]), model, params, (cases, q),

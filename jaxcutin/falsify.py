@@ -145,7 +145,9 @@ def _score_grad(x, lead_len, lat_steps, stop_ok, p, tau, model, static: int, smo
     def total(x):
         c = _jax_cases(x, lead_len, lat_steps, stop_ok)
         with ops.smooth(tau) if smooth else contextlib.nullcontext():
-            out = jax.vmap(partial(engine.simulate_case, scn, model, static, False))(pc, c)
+            sim = partial(engine.simulate_case, scn, model, static, False,
+                          unroll=engine.unroll_for(n))
+            out = jax.vmap(sim)(pc, c)
         return out["min_sep_m"].sum(), out["min_sep_m"]
 
     (_, score), g = jax.value_and_grad(total, has_aux=True)(x)

@@ -94,13 +94,14 @@ def _run(c, p, tau: float, model, static, shared=None) -> Outcome:
     with ops.smooth(tau) if tau else contextlib.nullcontext():
         # one vmap over every case: the engine's chunks (lax.map) measured slower here,
         # 3.0 s against 2.2 s a value-and-gradient step on the training grid
+        unroll = engine.unroll_for(c.ego_v_mps.shape[0])
         if shared is None:
-            one = partial(engine.simulate_case, scn, model, static, False)
+            one = partial(engine.simulate_case, scn, model, static, False, unroll=unroll)
             out = jax.vmap(one)(per_case(c.ego_v_mps.shape[0]), c)
         else:
             reps, index = shared
             one = engine.with_shared_prepass(scn, model, static, False,
-                                             (per_case(reps.ego_v_mps.shape[0]), reps))
+                                             (per_case(reps.ego_v_mps.shape[0]), reps), unroll)
             out = jax.vmap(one)(per_case(c.ego_v_mps.shape[0]), (c, index))
     return Outcome(crash=out["crash"].astype(dtype), decel_sq=out.get("decel_sq"),
                    peak_decel=out["peak_decel_mps2"])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -139,6 +141,36 @@ def test_jit_equals_no_jit(model):
             np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(plain[k]), rtol=1e-12)
         else:
             np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(plain[k]))
+
+
+@pytest.mark.parametrize("model", ["CC_human_driver", *(
+    pytest.param(m, marks=pytest.mark.slow) for m in ("FSM", "RSS", "Reg157", "DBN"))])
+def test_one_step_per_loop_iteration_gives_the_bits_of_two(model):
+    """Small batches and traces loop one main-phase step per iteration (they compile
+    faster), larger ones two (they run faster): the steps' arithmetic, and so every bit
+    of the outcomes and rows, is the same."""
+    assert engine.unroll_for(engine.SMALL_BATCH) == 1
+    assert engine.unroll_for(engine.SMALL_BATCH + 1) == engine.UNROLL == 2
+    scn, m = scenarios.get("cut_in"), models.get(model)
+    cases, _ = scn.make_cases(scn.case_frame(cases=CASES), m, m.params_cls(), np.float64)
+    params = engine.broadcast_params(m.params_cls(), cases.n)
+    static = scn.static(cases)
+    trace = model != "CC_human_driver"  # the fast tier's case: outcomes only
+
+    def run(unroll):
+        def batch(p, c):
+            if m.prepass is None:
+                return jax.vmap(partial(engine.simulate_case, scn, m, static, trace,
+                                        unroll=unroll))(p, c)
+            one = engine.with_prepass(scn, m, static, trace,
+                                      engine.prepasses(scn, m, static, p, c), unroll)
+            return jax.vmap(one)(p, (c, jnp.arange(cases.n, dtype=jnp.int32)))
+
+        return jax.jit(batch)(params, cases)
+
+    once, twice = run(1), run(2)
+    for a, b, in zip(jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
 @pytest.mark.parametrize("model", BASELINES)
