@@ -3,7 +3,9 @@ trace gives, is rewritten when damaged, and is never used for a plugin's model."
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -23,18 +25,71 @@ def _run(model="CC_human_driver"):
     return {k: np.asarray(v) for k, v in execute().items()}
 
 
-@pytest.fixture
-def cache(tmp_path, monkeypatch):
+@contextlib.contextmanager
+def _cache_in(folder):
+    """The compilation cache in ``folder`` (yields its ``programs/``), no program kept in
+    memory before or after."""
     import jax
 
     before = jax.config.jax_compilation_cache_dir
-    monkeypatch.setenv("JAXCUTIN_CACHE_DIR", str(tmp_path))
-    monkeypatch.delenv("JAXCUTIN_NO_CACHE", raising=False)
-    _config.configure_cache()
-    engine._COMPILED.clear()
-    yield tmp_path / "programs"
-    engine._COMPILED.clear()
-    jax.config.update("jax_compilation_cache_dir", before)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXCUTIN_CACHE_DIR", str(folder))
+        mp.delenv("JAXCUTIN_NO_CACHE", raising=False)
+        _config.configure_cache()
+        engine._COMPILED.clear()
+        try:
+            yield folder / "programs"
+        finally:
+            engine._COMPILED.clear()
+            jax.config.update("jax_compilation_cache_dir", before)
+
+
+@pytest.fixture
+def cache(tmp_path):
+    with _cache_in(tmp_path) as programs:
+        yield programs
+
+
+@pytest.fixture(scope="module")
+def traced(tmp_path_factory):
+    """``traced(model)``: the outputs of the program traced and compiled with the cache off
+    (``--no-cache``: nothing written), which every program read back must give; made once
+    a module."""
+    got = {}
+
+    def get(model):
+        if model not in got:
+            folder = tmp_path_factory.mktemp("no-cache")
+            with _cache_in(folder) as programs:
+                _config.configure_cache(enabled=False)
+                got[model] = _run(model)
+                assert not programs.exists() and not any(folder.iterdir())
+        return got[model]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def primed(tmp_path_factory):
+    """``primed(model, into)``: fills the folder ``into`` as a first run of ``model`` from an
+    empty cache leaves it (its export and its kept executable) and returns that run's
+    outputs. The first run happens once a module, in a folder of its own that each test
+    copies, so that the tests below do not each compile the program anew. (JAX's own
+    entry in a copy is not found: its cache key holds the folder's path.)"""
+    made = {}
+
+    def prime(model, into):
+        if model not in made:
+            folder = tmp_path_factory.mktemp("primed")
+            with _cache_in(folder) as programs:
+                out = _run(model)
+                assert len(list(programs.glob("*.jaxexport"))) == 1
+                assert len(list(programs.glob("*.xla"))) == 1  # compiled here: kept
+            made[model] = folder, out
+        shutil.copytree(made[model][0], into, dirs_exist_ok=True)
+        return made[model][1]
+
+    return prime
 
 
 def _equal(a, b):
@@ -44,28 +99,22 @@ def _equal(a, b):
 
 
 @pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
-def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model):
-    _config.configure_cache(enabled=False)
-    traced = _run(model)  # the cache off (--no-cache): traced as ever, nothing written
-    assert not cache.exists()
-    engine._COMPILED.clear()
-    _config.configure_cache()
-    first = _run(model)  # traced, exported
-    files = list(cache.glob("*.jaxexport"))
-    assert len(files) == 1
-    engine._COMPILED.clear()
+def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model, traced,
+                                                            primed):
+    first = primed(model, cache.parent)  # traced, exported (and compiled) from empty
+    assert len(list(cache.glob("*.jaxexport"))) == 1
 
     def no_trace(*a):
         raise AssertionError("traced again although its export is cached")
 
     monkeypatch.setattr(engine, "_export", no_trace)
     again = _run(model)  # read back, not traced
-    _equal(traced, first)
-    _equal(traced, again)
+    _equal(traced(model), first)
+    _equal(traced(model), again)
 
 
-def test_a_damaged_export_is_traced_anew_and_rewritten(cache):
-    good = _run()
+def test_a_damaged_export_is_traced_anew_and_rewritten(cache, primed):
+    good = primed("CC_human_driver", cache.parent)
     (path,) = cache.glob("*.jaxexport")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
@@ -93,7 +142,7 @@ def test_variants_and_plugins(cache):
     assert not engine._built_in(scenarios.get("cut_in"), plugin)
 
 
-def test_the_crash_only_scenario_has_programs_of_its_own(cache):
+def test_the_crash_only_scenario_has_programs_of_its_own(cache, primed):
     """Exported once each, the full and the crash-only cut-in programs are read back as
     themselves: the crash-only one's measures stay NaN, the full one's are values."""
     frame = scenarios.get("cut_in").case_frame(cases=CASES)
@@ -104,6 +153,7 @@ def test_the_crash_only_scenario_has_programs_of_its_own(cache):
         return ({k: np.asarray(v) for k, v in full.items()},
                 {k: np.asarray(v) for k, v in lean.items()})
 
+    primed("CC_human_driver", cache.parent)  # the full program's files
     first = both()
     assert len(list(cache.glob("*.jaxexport"))) == 2
     engine._COMPILED.clear()
@@ -119,29 +169,25 @@ def _fail(*a):
 
 
 @pytest.mark.parametrize("model", ["CC_human_driver", pytest.param("DBN", marks=pytest.mark.slow)])
-def test_the_kept_executable_gives_the_traced_ones_outputs(cache, monkeypatch, model):
+def test_the_kept_executable_gives_the_traced_ones_outputs(cache, monkeypatch, model, traced,
+                                                          primed):
     """A program compiled in this process is kept (``.xla``) and read back by the next
     one without its export or JAX's cache: the same outputs, bit for bit."""
-    _config.configure_cache(enabled=False)
-    traced = _run(model)
-    engine._COMPILED.clear()
-    _config.configure_cache()
-    first = _run(model)  # traced, exported, compiled (JAX's cache is empty): kept
+    first = primed(model, cache.parent)  # traced, exported, compiled (JAX's cache empty): kept
     (exe,) = cache.glob("*.xla")
-    assert exe.stat().st_mode & 0o777 == 0o666 & ~umask()
-    engine._COMPILED.clear()
+    assert exe.stat().st_mode & 0o777 == 0o666 & ~umask()  # as written (copies keep modes)
     monkeypatch.setattr(engine, "_deserialize", _fail)
     monkeypatch.setattr(engine, "_export", _fail)
     again = _run(model)
-    _equal(traced, first)
-    _equal(traced, again)
+    _equal(traced(model), first)
+    _equal(traced(model), again)
 
 
-def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, monkeypatch):
+def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, monkeypatch, primed):
     """The export's key holds the package's code hash, so a change of any file exports
     the program again, and JAX's cache then holds its compiled form, which cannot be kept:
     the executable is named by the exported program itself, and found again."""
-    good = _run()
+    good = primed("CC_human_driver", cache.parent)
     (exe,) = cache.glob("*.xla")
     engine._COMPILED.clear()
     monkeypatch.setattr(engine, "_code_hash", lambda: "another version")
@@ -156,7 +202,7 @@ def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, m
 def test_a_damaged_executable_is_removed_and_one_from_jaxs_cache_not_kept(cache):
     """A damaged ``.xla`` is compiled anew; a program JAX read from its own cache cannot be
     serialised whole, so none is kept from it (the next process reads the export)."""
-    good = _run()
+    good = _run()  # compiled here: JAX's cache keys hold its folder, copies miss
     (exe,) = cache.glob("*.xla")
     exe.write_bytes(exe.read_bytes()[:1000])
     engine._COMPILED.clear()
@@ -172,7 +218,7 @@ def test_an_executable_that_cannot_run_is_removed_and_rebuilt(cache, monkeypatch
     """Were an ``.xla`` written from a program JAX read from its own cache (here: its
     cache hits go unseen), it would load but fail when run: the first run is checked, the
     file removed and the program rebuilt from its export, with the same outputs."""
-    good = _run()
+    good = _run()  # compiled here: JAX's cache keys hold its folder, copies miss
     (exe,) = cache.glob("*.xla")
     exe.unlink()
     engine._COMPILED.clear()
