@@ -1,13 +1,16 @@
 """XLA compile options against compile time, run time and bit equality, for one model.
 
     python sweeps/bench_compile_options.py MODEL [N] [--trace]
+    python sweeps/bench_compile_options.py MODEL [N] [--trace] --unroll 1 --default-only
 
 Lowers the model's scan over N off-grid cut-in cases (sweeps/snapshot.py's, default 400;
 ``--trace``: with the per-step rows) once, compiles it under each option set of OPTIONS
 in this process, runs each executable (median of 5) and says whether every output is
 bit for bit the default's. The persistent cache is off, so every compile is a compile.
 Found on 2026-12-24 (docs/development.md): the options that compile faster change the
-DBN's trace, so none is used.
+DBN's trace, so none is used. ``--unroll K``: the main phase's steps per loop iteration
+instead of the engine's choice (:func:`jaxcutin.engine.unroll_for`), to time one against
+two in fresh processes; ``--default-only``: XLA's default options alone.
 """
 
 from __future__ import annotations
@@ -54,11 +57,15 @@ def main() -> None:
     ap.add_argument("model")
     ap.add_argument("n", type=int, nargs="?", default=400)
     ap.add_argument("--trace", action="store_true")
+    ap.add_argument("--unroll", type=int, choices=(1, 2), help="steps per loop iteration")
+    ap.add_argument("--default-only", action="store_true", help="no other XLA options")
     a = ap.parse_args()
     _config.configure_cache(enabled=False)
+    if a.unroll:
+        engine.unroll_for = lambda n_pad: a.unroll
     low, args = lowered(a.model, a.n, a.trace)
     reference = None
-    for options in OPTIONS:
+    for options in OPTIONS[:1] if a.default_only else OPTIONS:
         t0 = time.perf_counter()
         try:
             compiled = low.compile(compiler_options=options or None)
@@ -75,7 +82,9 @@ def main() -> None:
         reference = leaves if reference is None else reference
         equal = all(np.array_equal(x, y, equal_nan=True) for x, y in
                     zip(reference, leaves, strict=True))
-        print(json.dumps({"model": a.model, "cases": a.n, "trace": a.trace, "options": options,
+        print(json.dumps({"model": a.model, "cases": a.n, "trace": a.trace,
+                          "unroll": a.unroll or engine.unroll_for(engine.bucket_cases(a.n)),
+                          "options": options,
                           "compile_s": round(compile_s, 2),
                           "run_s": round(float(np.median(runs)), 4), "bit_equal": equal}),
               flush=True)
