@@ -49,9 +49,10 @@ from .models.base import Check, Obs, SafetyModel, overlap
 
 UNROLL = 2  # main-phase steps per loop iteration: halves XLA's carry copies (-10 %)
 # Batches of at most this many (padded) cases, traces among them, loop one step per
-# iteration: XLA compiles their programs 20 to 35 % faster, they run for milliseconds,
-# and the results are the same bits (the steps' arithmetic is the same; 2026-12-24,
-# docs/development.md). Larger batches run 0 to 27 % slower unrolled once (both grids).
+# iteration: XLA compiles their programs 16 to 35 % faster, they run in well under a
+# second, and the results are the same bits (the steps' arithmetic is the same;
+# docs/development.md, 2026-12-24). On both grids, one step per iteration ran up to 27 %
+# slower (FSM, CC_human_driver, Reg157), so larger batches keep two.
 SMALL_BATCH = 1024
 
 

@@ -53,8 +53,8 @@ def cache(tmp_path):
 @pytest.fixture(scope="module")
 def traced(tmp_path_factory):
     """``traced(model)``: the outputs of the program traced and compiled with the cache off
-    (``--no-cache``: nothing written), which every program read back must give; made once
-    a module."""
+    (``--no-cache``: no export nor executable written), which every program read back must
+    give; made once a module."""
     got = {}
 
     def get(model):
@@ -74,8 +74,9 @@ def primed(tmp_path_factory):
     """``primed(model, into)``: fills the folder ``into`` as a first run of ``model`` from an
     empty cache leaves it (its export and its kept executable) and returns that run's
     outputs. The first run happens once a module, in a folder of its own that each test
-    copies, so that the tests below do not each compile the program anew. (JAX's own
-    entry in a copy is not found: its cache key holds the folder's path.)"""
+    copies (``programs/``), so that the tests below do not each compile the program anew.
+    (JAX's own entries are not copied: their keys hold the folder's path, and JAX's cache
+    stays in the folder it was set up in, a process's first.)"""
     made = {}
 
     def prime(model, into):
@@ -86,7 +87,7 @@ def primed(tmp_path_factory):
                 assert len(list(programs.glob("*.jaxexport"))) == 1
                 assert len(list(programs.glob("*.xla"))) == 1  # compiled here: kept
             made[model] = folder, out
-        shutil.copytree(made[model][0], into, dirs_exist_ok=True)
+        shutil.copytree(made[model][0] / "programs", into / "programs", dirs_exist_ok=True)
         return made[model][1]
 
     return prime
@@ -102,13 +103,18 @@ def _equal(a, b):
 def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model, traced,
                                                             primed):
     first = primed(model, cache.parent)  # traced, exported (and compiled) from empty
-    assert len(list(cache.glob("*.jaxexport"))) == 1
+    (exe,) = cache.glob("*.xla")
+    exe.unlink()  # else the kept executable would be read, not the export
 
     def no_trace(*a):
         raise AssertionError("traced again although its export is cached")
 
     monkeypatch.setattr(engine, "_export", no_trace)
-    again = _run(model)  # read back, not traced
+    deserialized = []
+    real = engine._deserialize
+    monkeypatch.setattr(engine, "_deserialize", lambda d: deserialized.append(d) or real(d))
+    again = _run(model)  # read back and compiled, not traced
+    assert len(deserialized) == 1
     _equal(traced(model), first)
     _equal(traced(model), again)
 
@@ -193,10 +199,17 @@ def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, m
     monkeypatch.setattr(engine, "_code_hash", lambda: "another version")
     loaded = []
     real = engine._load_executable
-    monkeypatch.setattr(engine, "_load_executable", lambda p: loaded.append(p) or real(p))
+
+    def load(p):
+        got = real(p)
+        loaded.append((p, got is not None))
+        return got
+
+    monkeypatch.setattr(engine, "_load_executable", load)
+    monkeypatch.setattr(engine, "_save_executable", _fail)  # found, so not compiled again
     _equal(good, _run())
     assert len(list(cache.glob("*.jaxexport"))) == 2  # exported again under its new key
-    assert list(cache.glob("*.xla")) == [exe] and loaded == [exe]
+    assert list(cache.glob("*.xla")) == [exe] and loaded == [(exe, True)]
 
 
 def test_a_damaged_executable_is_removed_and_one_from_jaxs_cache_not_kept(cache):

@@ -169,7 +169,7 @@ def test_one_step_per_loop_iteration_gives_the_bits_of_two(model):
         return jax.jit(batch)(params, cases)
 
     once, twice = run(1), run(2)
-    for a, b, in zip(jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
+    for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
