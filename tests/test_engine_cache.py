@@ -195,7 +195,6 @@ def test_a_changed_package_finds_the_executable_of_an_unchanged_program(cache, m
     the executable is named by the exported program itself, and found again."""
     good = primed("CC_human_driver", cache.parent)
     (exe,) = cache.glob("*.xla")
-    engine._COMPILED.clear()
     monkeypatch.setattr(engine, "_code_hash", lambda: "another version")
     loaded = []
     real = engine._load_executable

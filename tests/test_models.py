@@ -154,19 +154,13 @@ def test_one_step_per_loop_iteration_gives_the_bits_of_two(model):
     scn, m = scenarios.get("cut_in"), models.get(model)
     cases, _ = scn.make_cases(scn.case_frame(cases=CASES), m, m.params_cls(), np.float64)
     params = engine.broadcast_params(m.params_cls(), cases.n)
-    static = scn.static(cases)
     trace = model != "CC_human_driver"  # the fast tier's case: outcomes only
 
-    def run(unroll):
-        def batch(p, c):
-            if m.prepass is None:
-                return jax.vmap(partial(engine.simulate_case, scn, m, static, trace,
-                                        unroll=unroll))(p, c)
-            one = engine.with_prepass(scn, m, static, trace,
-                                      engine.prepasses(scn, m, static, p, c), unroll)
-            return jax.vmap(one)(p, (c, jnp.arange(cases.n, dtype=jnp.int32)))
-
-        return jax.jit(batch)(params, cases)
+    def run(unroll):  # the engine's own batch, traced anew with the factor forced
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(engine, "unroll_for", lambda n_pad: unroll)
+            batch = partial(engine._run.__wrapped__, scn, m, scn.static(cases), trace)
+            return jax.jit(batch)(params, cases)
 
     once, twice = run(1), run(2)
     for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
