@@ -206,6 +206,7 @@ def sweep(
     perception: percep.Perception | Mapping | None = None,
     draws: int = 1,
     seed: int = 0,
+    measures: bool = True,
 ) -> pd.DataFrame:
     """Run every case with every model; one row per (model, case) (and draw).
 
@@ -232,6 +233,10 @@ def sweep(
     draws: with ``perception``, run every case this many times (paired: draw ``d`` of a
         case is the same perceived trajectory for every model).
     seed: the perception noise's seed (an integer in [0, 2**63)).
+    measures: False runs the scenario without its crash severity and criticality measures
+        (:meth:`~jaxcutin.scenarios.base.Scenario.crash_only`, cut-in): the measures'
+        columns (``Scenario.measure_columns``) are left out, every other column is the
+        same, and the scans are faster (what ``robustness`` runs).
 
     Returns a frame with the scenario's ``result_columns``; ``df.attrs["timing"]`` holds
     each model's compile and run seconds (summed over draws).
@@ -243,6 +248,11 @@ def sweep(
     check_protocol(protocol, scn)
     all_params = check_params(chosen, params)
     perception, draws, seed = check_perception(perception, draws, seed)
+    if not isinstance(measures, bool):
+        raise ValueError(f"measures must be True or False; got {measures!r}")
+    if not measures and scn.crash_only() is scn:
+        raise ValueError(f"measures: scenario {scn.name} folds no crash severity or "
+                         "criticality measures to leave out")
     frame = scn.case_frame(speed_range, cases)
 
     parts, timing = [], {n: {"compile_s": 0.0, "run_s": 0.0} for n in names}
@@ -250,7 +260,7 @@ def sweep(
         def one(name, draw=draw):
             t0 = time.perf_counter()
             made = prepare(scn, chosen[name], frame, all_params[name], dtype, protocol,
-                           perception=perception, seed=seed, draw=draw)
+                           perception=perception, seed=seed, draw=draw, measures=measures)
             return made, time.perf_counter() - t0
 
         # exact runs compile their programs side by side (XLA's compiler releases the GIL);
@@ -268,6 +278,8 @@ def sweep(
                 progress(f"{name}{at}: compiled in {compile_s:.2f} s, ran {len(frame):,} cases "
                          f"in {t2 - t1:.2f} s")
             res = scn.result_frame(model, frame, extra, out, protocol)
+            if not measures:  # never folded: left out, not NaN that reads as a result
+                res = res.drop(columns=list(scn.measure_columns), errors="ignore")
             if perception is not None:
                 res = with_perception_columns(res, model, out, perception, seed, draw)
             parts.append(res)

@@ -46,7 +46,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.random import threefry2x32_p
 
 from . import checks
 
@@ -307,6 +306,30 @@ def streams(static: tuple, s: Settings, keys) -> Streams:
     return Streams(words(0), words(1), words(2), fixed)
 
 
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))  # threefry2x32's, alternating by group
+_PARITY = np.uint32(0x1BD11BDA)  # the key schedule's constant (Salmon et al. 2011)
+
+
+def threefry2x32(k0, k1, x0, x1):
+    """The threefry2x32 hash (20 rounds) of counter words ``x0, x1`` under key ``k0, k1``
+    (uint32 arrays of one shape): bit for bit ``jax.extend.random.threefry2x32_p``,
+    the primitive under ``jax.random`` (tested against it).
+
+    Written out because JAX lowers that primitive on CPU as a loop over its five groups
+    of rounds, which XLA cannot fuse: each group then goes through memory. Unrolled, the
+    hash is one fused loop over the batch, about three times faster in a perception
+    draw's sample (docs/perception.md)."""
+    ks = (k0, k1, k0 ^ k1 ^ _PARITY)
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for g in range(5):
+        for r in _ROTATIONS[g % 2]:
+            x0 = x0 + x1
+            x1 = x0 ^ ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r)))
+        x0 = x0 + ks[(g + 1) % 3]
+        x1 = x1 + ks[(g + 2) % 3] + np.uint32(g + 1)
+    return x0, x1
+
+
 def draws_at(static: tuple, s: Settings, st: Streams, k):
     """Every case's noise ``sigma z`` per channel (``(n,)`` float32, None: quiet) and delay
     (``(n,)`` int32, None without latency) at loop index ``k``.
@@ -319,12 +342,12 @@ def draws_at(static: tuple, s: Settings, st: Streams, k):
     count = zero + jnp.asarray(k).astype(jnp.uint32)
 
     def hash_(w):
-        return threefry2x32_p.bind(w[:, 0], w[:, 1], zero, count)
+        return threefry2x32(w[:, 0], w[:, 1], zero, count)
 
     out = [None] * 4
     for pair, w in ((0, st.pos), (1, st.speed)):
         if noisy[2 * pair] or noisy[2 * pair + 1]:
-            bits = hash_(w)
+            bits = jax.lax.optimization_barrier(hash_(w))
             for j in range(2):
                 i = 2 * pair + j
                 if noisy[i]:

@@ -129,15 +129,16 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     t0 = time.perf_counter()
     for proto in protocols:
         # the exact run, with a perception run's columns (the DBN's restarts included)
+        # (the crash-only scenario throughout: the curves read no severity measure)
         exact = api.sweep(models=names, speed_range=speed_range, params=all_params,
-                          protocol=proto, perception=Perception())
+                          protocol=proto, perception=Perception(), measures=False)
         calm = exact.set_index(["model", *KEYS])["first_unsafe_s"].isna()
         for level in levels:
             p = perception_at(kind, level, latency_mode)
             k = draws if p.random() else 1  # level 0, constant latency: no draw differs
             res = exact if not p.active else api.sweep(
                 models=names, speed_range=speed_range, params=all_params, protocol=proto,
-                perception=p, draws=k, seed=seed)
+                perception=p, draws=k, seed=seed, measures=False)
             curve.append(_curve(res, calm, proto, kind, level, k).assign(
                 speed_range=speed_range))
             versus.append(_versus(res, proto, kind, level))

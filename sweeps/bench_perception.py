@@ -9,7 +9,9 @@ One run measures, on both grids (29,970 cases), compile apart (persistent cache 
 * the four baselines: the exact sweep's steady time (median of ``--runs``) against 10
   draws with position and speed noise, and 10 with noise and Poisson latency, each draw
   timed whole (the draw's sample, made once and shared by the models, then every model's
-  compiled scan), and the sample alone;
+  compiled scan), and the sample alone; then the same noisy draws of the crash-only
+  scenario (what ``robustness`` runs: no crash severity or criticality measures) against
+  the exact sweep of that scenario;
 * the DBN: its exact sweep (the grids share 18 lateral tracks), the same with a filter
   per case (as every noisy draw needs: its tracks are all different), and one noisy draw,
   with the filter's default sigmas and with sigmas matched to the noise;
@@ -49,8 +51,9 @@ NOISE_LATENCY = Perception(pos_sigma_m=0.1, speed_sigma_mps=0.1, latency_s=0.2,
 BEGIN, END = "<!-- perception-bench:begin -->", "<!-- perception-bench:end -->"
 
 
-def _cases(name: str, params=None):
+def _cases(name: str, params=None, measures: bool = True):
     scn = scenarios.get("cut_in")
+    scn = scn if measures else scn.crash_only()
     frame = scn.case_frame("all")
     m = models.get(name)
     cases, _ = scn.make_cases(frame, m, params or m.params_cls(), np.float64)
@@ -63,19 +66,21 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def exact_steady(names, runs: int, params=None, share: bool = True) -> dict:
+def exact_steady(names, runs: int, params=None, share: bool = True,
+                 measures: bool = True) -> dict:
     out = {}
     for name in names:
-        scn, m, _, cases = _cases(name, params)
+        scn, m, _, cases = _cases(name, params, measures)
         ex = engine.prepare(scn, m, cases, params, share=share)
         _timed(ex)
         out[name] = float(np.median([_timed(ex) for _ in range(runs)]))
     return out
 
 
-def noisy_draws(names, p: Perception, draws: int, params=None) -> dict:
-    """Every draw timed whole: its sample, then each model's scan (compiled beforehand)."""
-    scn, _, frame, cases = _cases(names[0])
+def noisy_draws(names, p: Perception, draws: int, params=None, measures: bool = True) -> dict:
+    """Every draw timed whole: its sample, then each model's scan (compiled beforehand);
+    ``measures=False``: the crash-only scenario (what ``robustness`` runs)."""
+    scn, _, frame, cases = _cases(names[0], measures=measures)
     values = frame[list(scn.case_columns)].to_numpy(np.float64)
     q = engine.perceive(scn, cases, p, 0, 0, values)
     fns = {n: engine.prepare(scn, models.get(n), cases, params, perception=q) for n in names}
@@ -114,7 +119,7 @@ def window_costs(sigmas, n: int = 2048) -> list[dict]:
 
 
 def markdown(mach, runs, draws, base, noisy, noisy_lat, dbn_rows, windows, peak_mb,
-             load_end) -> str:
+             load_end, lean_base=None, lean=None) -> str:
     exact = sum(base.values())
     lines = [
         f"Measured on {mach['date']} with `python sweeps/bench_perception.py "
@@ -127,17 +132,23 @@ def markdown(mach, runs, draws, base, noisy, noisy_lat, dbn_rows, windows, peak_
         f"{runs}) | {draws} draws | per draw | x exact per draw | the sample alone |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for label, r in (("noise 0.1 m, 0.1 m/s", noisy), ("noise + Poisson latency 0.2 s",
-                                                       noisy_lat)):
+    lean_exact = sum(lean_base.values()) if lean_base else None
+    for label, r, ex in (("noise 0.1 m, 0.1 m/s", noisy, exact),
+                         ("noise + Poisson latency 0.2 s", noisy_lat, exact),
+                         ("crash-only: noise 0.1 m, 0.1 m/s (robustness)", lean, lean_exact)):
         if r is None:
             continue
-        lines.append(f"| {label} | {exact:.2f} s | {r['whole_s']:.2f} s | "
-                     f"{r['per_draw_s']:.2f} s | {r['per_draw_s'] / exact:.2f} | "
+        lines.append(f"| {label} | {ex:.2f} s | {r['whole_s']:.2f} s | "
+                     f"{r['per_draw_s']:.2f} s | {r['per_draw_s'] / ex:.2f} | "
                      f"{r['sample_s']:.2f} s |")
     per_model = ", ".join(f"{n} {noisy[n]:.3f} s (exact {base[n]:.3f})" for n in base)
     lines += ["", f"Each model's scan in a noisy draw: {per_model}.",
               f"{draws} draws take {noisy['whole_s'] / exact:.1f}x the exact sweep's steady "
               f"time (the target was under 10x)."]
+    if lean is not None:
+        lines += [f"Crash-only (robustness's runs): {draws} draws take "
+                  f"{lean['whole_s'] / lean_exact:.1f}x the crash-only exact sweep and "
+                  f"{lean['whole_s'] / exact:.1f}x the exact sweep with the measures."]
     if dbn_rows:
         lines += ["", "| DBN, both grids | time | x its exact sweep |", "| --- | --- | --- |"]
         ref = dbn_rows[0][1]
@@ -168,6 +179,10 @@ def main() -> None:
     print("noise", noisy, flush=True)
     noisy_lat = noisy_draws(BASELINES, NOISE_LATENCY, draws)
     print("noise+latency", noisy_lat, flush=True)
+    lean_base = exact_steady(BASELINES, a.runs, measures=False)
+    print("exact crash-only", lean_base, flush=True)
+    lean = noisy_draws(BASELINES, NOISE, draws, measures=False)
+    print("noise crash-only", lean, flush=True)
     dbn_rows, windows = [], []
     if not a.quick:
         shared = exact_steady(["DBN"], 3)["DBN"]
@@ -184,7 +199,7 @@ def main() -> None:
         print("windows", windows, flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     text = markdown(mach, a.runs, draws, base, noisy, noisy_lat, dbn_rows, windows, peak,
-                    os.getloadavg()[0])
+                    os.getloadavg()[0], lean_base, lean)
     print(text)
     if a.update_readme:
         update_readme(text, path=ROOT / "docs" / "perception.md", begin=BEGIN, end=END)

@@ -121,6 +121,29 @@ def test_a_cases_noise_is_its_own_whatever_its_row_or_batch():
     _bits_equal(single, got, ["crash", "min_ttc", "peak_decel_mps2", "le_restarts"])
 
 
+def test_the_unrolled_hash_is_jaxs_threefry2x32_bit_for_bit():
+    """:func:`perception.threefry2x32` against the primitive under ``jax.random`` (the
+    oracle) on random words and on the edges of uint32, jitted and eager, in a batch of
+    a multiple of the vector width and one that is not."""
+    import jax
+    from jax.extend.random import threefry2x32_p
+
+    rng = np.random.default_rng(11)
+    edge = np.array([0, 1, 2**31 - 1, 2**31, 2**32 - 2, 2**32 - 1], np.uint32)
+    for n in (4096, 37):
+        words = rng.integers(0, 2**32, (4, n), dtype=np.uint32)
+        for i in range(4):  # every pairing of edge values across the four words
+            words[i, :edge.size ** 2] = (np.repeat(edge, edge.size) if i % 2
+                                         else np.tile(edge, edge.size))
+        want = threefry2x32_p.bind(*map(jax.numpy.asarray, words))
+        for fn in (percep.threefry2x32, jax.jit(percep.threefry2x32)):
+            got = fn(*map(jax.numpy.asarray, words))
+            for g, w in zip(got, want, strict=True):
+                assert g.dtype == np.uint32
+                np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert not np.array_equal(np.asarray(got[0]), words[2])  # it hashed something
+
+
 @pytest.mark.slow
 def test_the_noise_has_the_asked_spread():
     p = Perception(pos_sigma_m=0.3, speed_sigma_mps=0.5)
@@ -299,3 +322,26 @@ def test_the_perception_path_is_exact_on_the_grids_for_every_model():
     base = jaxcutin.sweep(models=MODELS)
     zero = jaxcutin.sweep(models=MODELS, perception=Perception())
     _bits_equal(base, zero, base.columns)
+
+
+@pytest.mark.slow
+def test_a_sweep_without_the_measures_drops_their_columns_and_keeps_every_other_bit():
+    """What ``robustness`` runs: perception draws of the crash-only scenario."""
+    kw = dict(models="CC_human_driver,DBN", cases=CASES, perception=NOISY, draws=2, seed=4)
+    full = jaxcutin.sweep(**kw)
+    lean = jaxcutin.sweep(**kw, measures=False)
+    dropped = list(scenarios.get("cut_in").measure_columns)
+    assert set(dropped) <= set(full.columns) and not set(dropped) & set(lean.columns)
+    assert list(lean.columns) == [c for c in full.columns if c not in dropped]
+    assert full["crash"].any() and not full["crash"].all()
+    _bits_equal(full, lean, [c for c in lean.columns if c not in ("model", "speed_range")])
+    assert (full["model"] == lean["model"]).all()
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(measures="no"), "measures must be True or False"),
+    (dict(scenario="cut_out", models="FSM", measures=False), "folds no crash severity"),
+])
+def test_a_sweep_refuses_measures_it_cannot_leave_out(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        jaxcutin.sweep(**{"cases": None, **kw})
