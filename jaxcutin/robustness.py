@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import api, checks, io, stats
+from . import api, checks, engine, io, stats
 from . import models as model_registry
 from . import perception as percep
 from .perception import LATENCY_MODES, MAX_LATENCY_S, MAX_SIGMA, Perception
@@ -127,6 +127,7 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
     tq = progress_bar(len(protocols) * len(levels), "level", f"robustness {kind}", bar)
     curve, versus = [], []
     t0 = time.perf_counter()
+    made = {m: engine.PROGRAMS[m] for m in names}
     for proto in protocols:
         # the exact run, with a perception run's columns (the DBN's restarts included)
         # (the crash-only scenario throughout: the curves read no severity measure)
@@ -148,6 +149,10 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
                 f"x {len(names)} models ({time.perf_counter() - t0:.0f} s so far)")
     if tq is not None:
         tq.close()
+    # per protocol, the exact run's program and the noisy draws' (the levels of a kind
+    # share theirs; a constant latency is a program of its own)
+    say("programs made (compiled, or read from the cache): " + ", ".join(
+        f"{m} {engine.PROGRAMS[m] - k}" for m, k in made.items()))
     return (pd.concat(curve, ignore_index=True)[COLUMNS],
             pd.concat(versus, ignore_index=True))
 

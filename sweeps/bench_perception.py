@@ -79,14 +79,26 @@ def exact_steady(names, runs: int, params=None, share: bool = True,
 
 def noisy_draws(names, p: Perception, draws: int, params=None, measures: bool = True) -> dict:
     """Every draw timed whole: its sample, then each model's scan (compiled beforehand);
-    ``measures=False``: the crash-only scenario (what ``robustness`` runs)."""
-    scn, _, frame, cases = _cases(names[0], measures=measures)
+    ``measures=False``: the crash-only scenario (what ``robustness`` runs). Before each
+    draw the exact sweep of the same models runs once (with the measures, and of the
+    crash-only scenario too with ``measures=False``), so that the ratios compare runs
+    that took turns on this noisy machine: ``exact_s`` (and ``exact_lean_s``) are their
+    medians."""
+    scn_full, _, frame, cases = _cases(names[0])
+    scn = scn_full if measures else scn_full.crash_only()
     values = frame[list(scn.case_columns)].to_numpy(np.float64)
     q = engine.perceive(scn, cases, p, 0, 0, values)
     fns = {n: engine.prepare(scn, models.get(n), cases, params, perception=q) for n in names}
-    jax.block_until_ready([f() for f in fns.values()])  # compiled and warm
+    exact = {"exact_s": [engine.prepare(scn_full, models.get(n), cases, params) for n in names]}
+    if not measures:
+        exact["exact_lean_s"] = [engine.prepare(scn, models.get(n), cases, params)
+                                 for n in names]
+    jax.block_until_ready([f() for f in [*fns.values(), *sum(exact.values(), [])]])  # warm
     sample_s, model_s, whole = [], {n: [] for n in names}, []
+    exact_s = {k: [] for k in exact}
     for d in range(1, draws + 1):
+        for k, fs in exact.items():
+            exact_s[k].append(sum(_timed(f) for f in fs))
         t0 = time.perf_counter()
         q = jax.block_until_ready(engine.perceive(scn, cases, p, 0, d, values))
         t1 = time.perf_counter()
@@ -97,6 +109,7 @@ def noisy_draws(names, p: Perception, draws: int, params=None, measures: bool = 
         whole.append(time.perf_counter() - t0)
     return {"sample_s": float(np.median(sample_s)), "whole_s": float(np.sum(whole)),
             "per_draw_s": float(np.median(whole)),
+            **{k: float(np.median(v)) for k, v in exact_s.items()},
             **{n: float(np.median(v)) for n, v in model_s.items()}}
 
 
@@ -119,36 +132,43 @@ def window_costs(sigmas, n: int = 2048) -> list[dict]:
 
 
 def markdown(mach, runs, draws, base, noisy, noisy_lat, dbn_rows, windows, peak_mb,
-             load_end, lean_base=None, lean=None) -> str:
-    exact = sum(base.values())
+             load_end, lean=None) -> str:
     lines = [
         f"Measured on {mach['date']} with `python sweeps/bench_perception.py "
         f"--update-readme` (one run, side by side): {mach['cpu']}, {mach['cores']} cores, "
         f"JAX {mach['jax']}; load average {mach['load']:.2f} at the start, {load_end:.2f} at "
         f"the end. Both grids (29,970 cases), float64, compile apart; a draw is timed whole "
-        f"(its sample, made once for all models, then each model's scan).",
+        f"(its sample, made once for all models, then each model's scan), and the exact "
+        f"sweep of the same models runs before each draw (its median here: the two took "
+        f"turns).",
         "",
-        "| four baselines, both grids | exact sweep (median of "
-        f"{runs}) | {draws} draws | per draw | x exact per draw | the sample alone |",
+        f"| four baselines, both grids | exact sweep | {draws} draws | per draw | "
+        "x exact per draw | the sample alone |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    lean_exact = sum(lean_base.values()) if lean_base else None
-    for label, r, ex in (("noise 0.1 m, 0.1 m/s", noisy, exact),
-                         ("noise + Poisson latency 0.2 s", noisy_lat, exact),
-                         ("crash-only: noise 0.1 m, 0.1 m/s (robustness)", lean, lean_exact)):
+    rows = [("noise 0.1 m, 0.1 m/s", noisy, "exact_s"),
+            ("noise + Poisson latency 0.2 s", noisy_lat, "exact_s")]
+    if lean is not None:
+        rows += [("crash-only (robustness's runs), noise 0.1 m, 0.1 m/s", lean, "exact_s"),
+                 ("the same against the crash-only exact sweep", lean, "exact_lean_s")]
+    for label, r, key in rows:
         if r is None:
             continue
+        ex = r[key]
         lines.append(f"| {label} | {ex:.2f} s | {r['whole_s']:.2f} s | "
                      f"{r['per_draw_s']:.2f} s | {r['per_draw_s'] / ex:.2f} | "
                      f"{r['sample_s']:.2f} s |")
-    per_model = ", ".join(f"{n} {noisy[n]:.3f} s (exact {base[n]:.3f})" for n in base)
-    lines += ["", f"Each model's scan in a noisy draw: {per_model}.",
-              f"{draws} draws take {noisy['whole_s'] / exact:.1f}x the exact sweep's steady "
-              f"time (the target was under 10x)."]
+    per_model = ", ".join(f"{n} {noisy[n]:.3f} s" for n in BASELINES)
+    lines += ["", f"Each model's scan in a noisy draw: {per_model} (the exact steady state, "
+              f"median of {runs} before the draws: "
+              + ", ".join(f"{n} {base[n]:.3f} s" for n in BASELINES) + ").",
+              f"{draws} draws take {noisy['whole_s'] / noisy['exact_s']:.1f}x the exact "
+              "sweep's time (the target was under 10x)."]
     if lean is not None:
-        lines += [f"Crash-only (robustness's runs): {draws} draws take "
-                  f"{lean['whole_s'] / lean_exact:.1f}x the crash-only exact sweep and "
-                  f"{lean['whole_s'] / exact:.1f}x the exact sweep with the measures."]
+        lines += [f"Crash-only, as `robustness` runs them: {draws} draws take "
+                  f"{lean['whole_s'] / lean['exact_s']:.1f}x the exact sweep with the "
+                  f"measures and {lean['whole_s'] / lean['exact_lean_s']:.1f}x the "
+                  "crash-only exact sweep."]
     if dbn_rows:
         lines += ["", "| DBN, both grids | time | x its exact sweep |", "| --- | --- | --- |"]
         ref = dbn_rows[0][1]
@@ -179,8 +199,6 @@ def main() -> None:
     print("noise", noisy, flush=True)
     noisy_lat = noisy_draws(BASELINES, NOISE_LATENCY, draws)
     print("noise+latency", noisy_lat, flush=True)
-    lean_base = exact_steady(BASELINES, a.runs, measures=False)
-    print("exact crash-only", lean_base, flush=True)
     lean = noisy_draws(BASELINES, NOISE, draws, measures=False)
     print("noise crash-only", lean, flush=True)
     dbn_rows, windows = [], []
@@ -199,7 +217,7 @@ def main() -> None:
         print("windows", windows, flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     text = markdown(mach, a.runs, draws, base, noisy, noisy_lat, dbn_rows, windows, peak,
-                    os.getloadavg()[0], lean_base, lean)
+                    os.getloadavg()[0], lean)
     print(text)
     if a.update_readme:
         update_readme(text, path=ROOT / "docs" / "perception.md", begin=BEGIN, end=END)

@@ -9,7 +9,7 @@ import pytest
 import scipy.special
 
 import jaxcutin
-from jaxcutin import cli, stats
+from jaxcutin import cli, engine, stats
 from jaxcutin import robustness as rob
 
 
@@ -121,14 +121,18 @@ def test_one_case_writes_the_perceived_columns(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_robustness_files_and_curves(tmp_path):
+def test_robustness_files_and_curves(tmp_path, capsys):
     out = tmp_path / "rob"
-    argv = ["robustness", "--kind", "pos", "--levels", "0,0.3", "--draws", "2",
+    argv = ["robustness", "--kind", "pos", "--levels", "0,0.3,0.5", "--draws", "2",
             "--range", "low", "--models", "FSM,CC_human_driver", "--out", str(out)]
+    engine._COMPILED.clear()  # every program made in this run (compiled or read back)
     assert cli.main(argv) == 0
+    # the exact run's program and one for the noisy levels, per model
+    assert ("programs made (compiled, or read from the cache): FSM 2, CC_human_driver 2"
+            in capsys.readouterr().err)
     curve = pd.read_csv(out / "robustness.csv")
     assert list(curve.columns) == rob.COLUMNS
-    assert len(curve) == 4 and (curve["ci_low"] <= curve["crash_pct"]).all()
+    assert len(curve) == 6 and (curve["ci_low"] <= curve["crash_pct"]).all()
     zero = curve[curve["level"] == 0]
     assert (zero["unneeded_braking_pct"] == 0).all() and (zero["draws"] == 1).all()
     base = jaxcutin.sweep(models="FSM,CC_human_driver", speed_range="low")

@@ -95,9 +95,12 @@ def test_summary_has_the_mean_impact_speed(traced):
 @pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
 def test_crash_only_scenario_gives_the_same_crashes_and_scores(model):
     """The callers that read only the crash and the danger score (rare events, crash
-    boundaries) run the cut-in scenario without the measures: those outputs bit for bit
-    the full scenario's, the measures left at their start values."""
+    boundaries, robustness) run the cut-in scenario without the measures: those outputs
+    bit for bit the full scenario's, the measures left at their start values."""
     from jaxcutin import api
+
+    assert cut_in.SCENARIO.crash_only() is cut_in.SCENARIO.crash_only()
+    assert cut_in.SCENARIO.crash_only().measures is False and cut_in.SCENARIO.measures
 
     rng = np.random.default_rng(5)
     ego = rng.uniform(10, 130, 300)
@@ -107,16 +110,17 @@ def test_crash_only_scenario_gives_the_same_crashes_and_scores(model):
     full = api.prepare("cut_in", model, frame, share=False)[0]()
     lean = api.prepare("cut_in", model, frame, share=False, measures=False)[0]()
     assert 20 < int(np.sum(full["crash"])) < 280  # both outcomes present
-    for k in ("crash", "crash_type", "min_sep_m", "min_ttc_s", "steps", "first_unsafe_s"):
+    for k in ("crash", "crash_type", "min_sep_m", "min_ttc_s", "steps", "first_unsafe_s",
+              "peak_decel_mps2", "peak_jerk_mps3"):
         np.testing.assert_array_equal(np.asarray(lean[k]), np.asarray(full[k]), err_msg=k)
     for k in cut_in.MEASURES_OUTPUTS:  # not values that could pass for "no exposure"
         assert np.isnan(np.asarray(lean[k])).all(), k
     assert np.isfinite(np.asarray(full["tet_s"])).all()
     assert np.isfinite(np.asarray(full["impact_speed_kmh"])).sum() == np.sum(full["crash"])
+    if model != "CC_human_driver":  # the traces' lane TTC is the scenario's, not the model's
+        return
     # a trace without the measures: the lane TTC (it reads the carried speed) is NaN
     _, rows = api.prepare("cut_in", model, frame.iloc[:3], trace=True, measures=False)[0]()
     assert np.isnan(np.asarray(rows["ttc_lane_s"])).all()
     _, rows = api.prepare("cut_in", model, frame.iloc[:3], trace=True)[0]()
     assert np.isfinite(np.asarray(rows["ttc_lane_s"])).any()
-    assert cut_in.SCENARIO.crash_only() is cut_in.SCENARIO.crash_only()
-    assert cut_in.SCENARIO.crash_only().measures is False and cut_in.SCENARIO.measures
