@@ -165,9 +165,11 @@ def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
         # the lane scenarios start each model at its own gap)
         leaves = hashlib.sha1(b"".join(np.ascontiguousarray(x).tobytes()
                                        for x in jax.tree.leaves(cases))).hexdigest()
+        # made for the padded batch the models run, so no model copies it to pad it
+        n_out = engine.padded_size(len(frame), min_cases)
         seen = percep.sample_cached(
-            lambda: engine.perceive(scn, cases, perception, seed, draw, values),
-            perception, values, seed, draw, scn.name, leaves)
+            lambda: engine.perceive(scn, cases, perception, seed, draw, values, n_out),
+            perception, values, seed, draw, scn.name, leaves, n_out)
     execute = engine.prepare(scn, m, _with_protocol(cases, protocol), params, trace,
                              share=share, min_cases=min_cases, perception=seen)
     return execute, extra

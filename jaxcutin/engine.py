@@ -402,6 +402,12 @@ def _perceive(scn, static, pstatic, n, cases, keys, settings, true=None):
     def at(_, k):  # every case's draws at index k: the outputs stack step-major
         return None, percep.draws_at(pstatic, settings, st, k)
 
+    if true is None:  # noise alone: each phase drawn where it is kept (no copy of a slice)
+        def drawn(lo, hi):
+            noise = jax.lax.scan(at, None, jnp.arange(lo, hi))[1][0]
+            return tuple(None if v is None else v[:, :n] for v in noise)
+
+        return percep.Sample(drawn(0, n_lead), drawn(n_lead, n_steps), None, None)
     noise, delay = jax.lax.scan(at, None, jnp.arange(n_steps))[1]
     values = list(noise)
     if delay is not None:  # latency: the watched vehicle's true values at max(k - d, 0)
@@ -425,16 +431,21 @@ def _perceive(scn, static, pstatic, n, cases, keys, settings, true=None):
     return percep.Sample(lead, main, d_lead, d_main)
 
 
-def perceive(scn, cases, perception, seed: int, draw: int, values: np.ndarray):
+def perceive(scn, cases, perception, seed: int, draw: int, values: np.ndarray,
+             n_out: int | None = None):
     """Draw ``draw`` of ``seed``: the watched vehicle of every case as the models perceive
     it (:class:`~jaxcutin.perception.Sample`, for :func:`prepare`'s ``perception``).
-    ``values``: the cases' scenario columns (float64, ``(n, columns)``), which key the noise."""
+    ``values``: the cases' scenario columns (float64, ``(n, columns)``), which key the noise.
+    ``n_out``: the sample's case count (default ``n``); more pad it as :func:`prepare` pads
+    the cases, the first case's draws repeated, so a sample made for :func:`padded_size`
+    cases is used as it is by every model of the draw instead of padded (copied) by each."""
     freq = float(np.asarray(cases.freq_hz).reshape(-1)[0])
     settings, pstatic = percep.settings(perception, freq)
     n = n_cases(cases)
+    n_out = n if n_out is None else max(int(n_out), n)
     # whole vector registers for every case: XLA's scalar remainder loop rounds the
     # transcendental functions differently, and a case's noise must not depend on its row
-    n_gen = -(-max(n, 1) // GEN_LANES) * GEN_LANES
+    n_gen = -(-max(n_out, 1) // GEN_LANES) * GEN_LANES
     values = np.concatenate([values, np.repeat(values[:1], n_gen - n, axis=0)])
     padded, static = _pad(cases, n_gen), scn.static(cases)
     true = None
@@ -445,8 +456,8 @@ def perceive(scn, cases, perception, seed: int, draw: int, values: np.ndarray):
             _TRUE.clear()
             _TRUE[key] = _true_tracks(scn, static, padded)
         true = _TRUE[key]
-    return _perceive(scn, static, pstatic, n, padded, percep.case_keys(seed, draw, values),
-                     settings, true)
+    return _perceive(scn, static, pstatic, n_out, padded,
+                     percep.case_keys(seed, draw, values), settings, true)
 
 
 GEN_LANES = 64  # perception samples are generated for a multiple of this many cases
@@ -619,6 +630,13 @@ def bucket_cases(n: int) -> int:
         return max(8, 1 << (n - 1).bit_length())
     step = 1 << (n.bit_length() - 5)
     return -(-n // step) * step
+
+
+def padded_size(n: int, min_cases: int = 0) -> int:
+    """The batch that :func:`prepare` runs ``n`` cases in (at least ``min_cases``):
+    :func:`bucket_cases`, rounded up to whole shards of the local devices."""
+    n_dev = jax.local_device_count()
+    return -(-bucket_cases(max(n, min_cases)) // n_dev) * n_dev
 
 
 def _pad(tree, n_pad: int):
@@ -839,7 +857,7 @@ def prepare(scn, model: SafetyModel, cases, params=None, trace: bool = False,
     n = n_cases(cases)
     dtype = np.asarray(cases.freq_hz).dtype
     n_dev = jax.local_device_count()
-    n_pad = -(-bucket_cases(max(n, min_cases)) // n_dev) * n_dev  # whole shards
+    n_pad = padded_size(n, min_cases)
     p = _pad(broadcast_params(params, n, dtype), n_pad)
     c = _pad(cases, n_pad)
     q = perception

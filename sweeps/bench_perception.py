@@ -87,7 +87,8 @@ def noisy_draws(names, p: Perception, draws: int, params=None, measures: bool = 
     scn_full, _, frame, cases = _cases(names[0])
     scn = scn_full if measures else scn_full.crash_only()
     values = frame[list(scn.case_columns)].to_numpy(np.float64)
-    q = engine.perceive(scn, cases, p, 0, 0, values)
+    n_out = engine.padded_size(engine.n_cases(cases))  # as api.prepare makes it
+    q = engine.perceive(scn, cases, p, 0, 0, values, n_out)
     fns = {n: engine.prepare(scn, models.get(n), cases, params, perception=q) for n in names}
     exact = {"exact_s": [engine.prepare(scn_full, models.get(n), cases, params) for n in names]}
     if not measures:
@@ -100,7 +101,7 @@ def noisy_draws(names, p: Perception, draws: int, params=None, measures: bool = 
         for k, fs in exact.items():
             exact_s[k].append(sum(_timed(f) for f in fs))
         t0 = time.perf_counter()
-        q = jax.block_until_ready(engine.perceive(scn, cases, p, 0, d, values))
+        q = jax.block_until_ready(engine.perceive(scn, cases, p, 0, d, values, n_out))
         t1 = time.perf_counter()
         sample_s.append(t1 - t0)
         for n in names:

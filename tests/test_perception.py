@@ -345,3 +345,22 @@ def test_a_sweep_without_the_measures_drops_their_columns_and_keeps_every_other_
 def test_a_sweep_refuses_measures_it_cannot_leave_out(kw, msg):
     with pytest.raises(ValueError, match=msg):
         jaxcutin.sweep(**{"cases": None, **kw})
+
+
+@pytest.mark.parametrize("p", [NOISY, Perception(pos_sigma_m=0.1, speed_sigma_mps=0.2)])
+def test_a_sample_made_for_the_padded_batch_is_the_padded_sample(p):
+    """What api.prepare asks for: a draw made for the batch the models run (the cases
+    padded with the first one) is each case's own sample, padded with the first case's."""
+    scn = scenarios.get("cut_in")
+    m = models.get("CC_human_driver")
+    cases, _ = scn.make_cases(CASES, m, m.params_cls(), np.float64)
+    values = CASES[list(scn.case_columns)].to_numpy(np.float64)
+    alone = engine.perceive(scn, cases, p, 3, 1, values)
+    padded = engine.perceive(scn, cases, p, 3, 1, values, engine.padded_size(len(CASES)))
+    n, n_pad = len(CASES), engine.padded_size(len(CASES))
+    assert n_pad > n
+    for a, b in zip(engine.jax.tree.leaves(alone), engine.jax.tree.leaves(padded), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape[1] == n and b.shape[1] == n_pad
+        assert a.tobytes() == np.ascontiguousarray(b[:, :n]).tobytes()
+        assert (b[:, n:] == b[:, :1]).all()
