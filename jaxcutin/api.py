@@ -166,7 +166,7 @@ def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
         leaves = hashlib.sha1(b"".join(np.ascontiguousarray(x).tobytes()
                                        for x in jax.tree.leaves(cases))).hexdigest()
         # made for the padded batch the models run, so no model copies it to pad it
-        n_out = engine.padded_size(len(frame), min_cases)
+        n_out = engine.padded_size(engine.n_cases(cases), min_cases)
         seen = percep.sample_cached(
             lambda: engine.perceive(scn, cases, perception, seed, draw, values, n_out),
             perception, values, seed, draw, scn.name, leaves, n_out)

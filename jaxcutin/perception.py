@@ -317,8 +317,8 @@ def threefry2x32(k0, k1, x0, x1):
 
     Written out because JAX lowers that primitive on CPU as a loop over its five groups
     of rounds, which XLA cannot fuse: each group then goes through memory. Unrolled, the
-    hash is one fused loop over the batch, about three times faster in a perception
-    draw's sample (docs/perception.md)."""
+    hash is one fused loop over the batch: about three times faster measured alone, though
+    a draw's sample gained only 2 to 10 %, its normals being most of it (docs/perception.md)."""
     ks = (k0, k1, k0 ^ k1 ^ _PARITY)
     x0, x1 = x0 + ks[0], x1 + ks[1]
     for g in range(5):

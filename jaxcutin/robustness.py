@@ -149,8 +149,8 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
                 f"x {len(names)} models ({time.perf_counter() - t0:.0f} s so far)")
     if tq is not None:
         tq.close()
-    # per protocol, the exact run's program and the noisy draws' (the levels of a kind
-    # share theirs; a constant latency is a program of its own)
+    # the exact run's program and the noisy draws' (the protocol is a per-case value, so
+    # both share them; the levels of a kind share theirs)
     say("programs made (compiled, or read from the cache): " + ", ".join(
         f"{m} {engine.PROGRAMS[m] - k}" for m, k in made.items()))
     return (pd.concat(curve, ignore_index=True)[COLUMNS],

@@ -132,9 +132,11 @@ def test_the_unrolled_hash_is_jaxs_threefry2x32_bit_for_bit():
     edge = np.array([0, 1, 2**31 - 1, 2**31, 2**32 - 2, 2**32 - 1], np.uint32)
     for n in (4096, 37):
         words = rng.integers(0, 2**32, (4, n), dtype=np.uint32)
-        for i in range(4):  # every pairing of edge values across the four words
-            words[i, :edge.size ** 2] = (np.repeat(edge, edge.size) if i % 2
-                                         else np.tile(edge, edge.size))
+        # every pairing of edge values in the key words, and (ordered otherwise) in the
+        # counter words
+        for i, e in enumerate((edge, edge, edge[::-1], edge[::-1])):
+            words[i, :edge.size ** 2] = (np.repeat(e, edge.size) if i in (1, 2)
+                                         else np.tile(e, edge.size))
         want = threefry2x32_p.bind(*map(jax.numpy.asarray, words))
         for fn in (percep.threefry2x32, jax.jit(percep.threefry2x32)):
             got = fn(*map(jax.numpy.asarray, words))
@@ -347,18 +349,24 @@ def test_a_sweep_refuses_measures_it_cannot_leave_out(kw, msg):
         jaxcutin.sweep(**{"cases": None, **kw})
 
 
-@pytest.mark.parametrize("p", [NOISY, Perception(pos_sigma_m=0.1, speed_sigma_mps=0.2)])
-def test_a_sample_made_for_the_padded_batch_is_the_padded_sample(p):
+@pytest.mark.parametrize("scenario, p", [
+    ("cut_in", NOISY), ("cut_in", Perception(pos_sigma_m=0.1, speed_sigma_mps=0.2)),
+    ("cut_out", Perception(pos_sigma_m=0.1, speed_sigma_mps=0.2)),  # no lead-in phase
+])
+def test_a_sample_made_for_the_padded_batch_is_the_padded_sample(scenario, p):
     """What api.prepare asks for: a draw made for the batch the models run (the cases
-    padded with the first one) is each case's own sample, padded with the first case's."""
-    scn = scenarios.get("cut_in")
+    padded with the first one) is each case's own sample, padded with the first case's.
+    130 cases: generated for 192 columns alone, for 256 padded."""
+    scn = scenarios.get(scenario)
+    frame = scn.case_frame("grid" if scenario == "cut_out" else "all").sample(
+        130, random_state=2).reset_index(drop=True)
     m = models.get("CC_human_driver")
-    cases, _ = scn.make_cases(CASES, m, m.params_cls(), np.float64)
-    values = CASES[list(scn.case_columns)].to_numpy(np.float64)
+    cases, _ = scn.make_cases(frame, m, m.params_cls(), np.float64)
+    values = frame[list(scn.case_columns)].to_numpy(np.float64)
+    n, n_pad = len(frame), engine.padded_size(len(frame))
+    assert n_pad == 256
     alone = engine.perceive(scn, cases, p, 3, 1, values)
-    padded = engine.perceive(scn, cases, p, 3, 1, values, engine.padded_size(len(CASES)))
-    n, n_pad = len(CASES), engine.padded_size(len(CASES))
-    assert n_pad > n
+    padded = engine.perceive(scn, cases, p, 3, 1, values, n_pad)
     for a, b in zip(engine.jax.tree.leaves(alone), engine.jax.tree.leaves(padded), strict=True):
         a, b = np.asarray(a), np.asarray(b)
         assert a.shape[1] == n and b.shape[1] == n_pad
