@@ -175,6 +175,17 @@ def prepare(scenario, model, frame: pd.DataFrame, params=None, dtype="float64",
     return execute, extra
 
 
+def check_measures(scn, measures) -> bool:
+    """``measures`` checked: a bool, and False only for a scenario with measures to leave
+    out (:meth:`~jaxcutin.scenarios.base.Scenario.crash_only`)."""
+    if not isinstance(measures, bool):
+        raise ValueError(f"measures must be True or False; got {measures!r}")
+    if not measures and scn.crash_only() is scn:
+        raise ValueError(f"measures: scenario {scn.name} folds no crash severity or "
+                         "criticality measures to leave out")
+    return measures
+
+
 def check_perception(perception, draws: int = 1, seed: int = 0, flags: dict | None = None):
     """``(Perception or None, draws, seed)`` checked; a mapping of Perception's fields is
     accepted for ``perception``. ``flags`` names the user's flags in errors."""
@@ -250,11 +261,7 @@ def sweep(
     check_protocol(protocol, scn)
     all_params = check_params(chosen, params)
     perception, draws, seed = check_perception(perception, draws, seed)
-    if not isinstance(measures, bool):
-        raise ValueError(f"measures must be True or False; got {measures!r}")
-    if not measures and scn.crash_only() is scn:
-        raise ValueError(f"measures: scenario {scn.name} folds no crash severity or "
-                         "criticality measures to leave out")
+    check_measures(scn, measures)
     frame = scn.case_frame(speed_range, cases)
 
     parts, timing = [], {n: {"compile_s": 0.0, "run_s": 0.0} for n in names}

@@ -156,12 +156,7 @@ class Run:
                  dtype: str = "float64", scenario: str = "cut_in", measures: bool = True):
         self.scn = api.check_scenario(scenario)
         self.scenario = scenario
-        if not isinstance(measures, bool):
-            raise ValueError(f"measures must be True or False; got {measures!r}")
-        if not measures and self.scn.crash_only() is self.scn:
-            raise ValueError(f"measures: scenario {scenario} folds no crash severity or "
-                             "criticality measures to leave out")
-        self.measures = measures
+        self.measures = api.check_measures(self.scn, measures)
         given = {k: tuple(map(float, v)) for k, v in (ranges or {}).items()}
         self.ranges = {**default_ranges(scenario), **given}
         check_args(cases, chunk, distribution, self.ranges, scenario)

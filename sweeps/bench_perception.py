@@ -51,9 +51,8 @@ NOISE_LATENCY = Perception(pos_sigma_m=0.1, speed_sigma_mps=0.1, latency_s=0.2,
 BEGIN, END = "<!-- perception-bench:begin -->", "<!-- perception-bench:end -->"
 
 
-def _cases(name: str, params=None, measures: bool = True):
+def _cases(name: str, params=None):
     scn = scenarios.get("cut_in")
-    scn = scn if measures else scn.crash_only()
     frame = scn.case_frame("all")
     m = models.get(name)
     cases, _ = scn.make_cases(frame, m, params or m.params_cls(), np.float64)
@@ -66,11 +65,10 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def exact_steady(names, runs: int, params=None, share: bool = True,
-                 measures: bool = True) -> dict:
+def exact_steady(names, runs: int, params=None, share: bool = True) -> dict:
     out = {}
     for name in names:
-        scn, m, _, cases = _cases(name, params, measures)
+        scn, m, _, cases = _cases(name, params)
         ex = engine.prepare(scn, m, cases, params, share=share)
         _timed(ex)
         out[name] = float(np.median([_timed(ex) for _ in range(runs)]))
