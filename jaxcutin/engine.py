@@ -953,7 +953,7 @@ def _export_path(static, leaves, in_tree):
     folder = jax.config.jax_compilation_cache_dir  # None where the cache is off
     scn, model, scn_static, trace = static
     if (folder is None or jax.local_device_count() > 1 or type(ops.current()) is not ops.Exact
-            or not _built_in(scn, model)):
+            or not _built_in(scn, model) or (model.prepass is not None and _kernel_on())):
         return None
     import jaxlib
 
@@ -964,6 +964,15 @@ def _export_path(static, leaves, in_tree):
                  [(np.shape(x), x.dtype.name) for x in leaves]))
     name = f"{hashlib.sha256(desc.encode()).hexdigest()[:32]}.jaxexport"
     return Path(folder) / "programs" / name
+
+
+def _kernel_on() -> bool:
+    """The DBN's opt-in filter kernel (:mod:`jaxcutin.lateral_evidence.kernel`): its
+    programs hold a custom call, which an export cannot carry; they are compiled (and kept
+    in JAX's cache) instead."""
+    from .lateral_evidence import kernel
+
+    return kernel.enabled()
 
 
 def _read(path) -> bytes | None:

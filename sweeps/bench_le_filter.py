@@ -1,7 +1,7 @@
 """Benchmark of the DBN's LE filter per case: the DBN without shared tracks against
 CC_human_driver, per case-step, side by side in one process.
 
-    python sweeps/bench_le_filter.py [--cases 4096,65536] [--runs 5] [--prepass]
+    python sweeps/bench_le_filter.py [--cases 4096,65536] [--runs 5] [--prepass] [--kernel]
     python sweeps/bench_le_filter.py --window [--cases 128,1024] [--slices 366]
 
 Cases are a Monte Carlo run's (``montecarlo.sample``, the uniform distribution: every
@@ -13,7 +13,10 @@ filters its own lateral track in the pre-pass, ``share=False``) and ``DBN, share
 readings`` (what Monte Carlo runs: one filter per distinct sequence of binned readings,
 ``engine.share_readings``; the time includes ``prepare``, which computes and searches
 the readings every run); with ``--prepass`` also the pre-pass alone
-(``engine.prepasses``), per case-slice.
+(``engine.prepasses``), per case-slice; with ``--kernel`` also the DBN without shared
+tracks with the opt-in filter kernel (``JAXCUTIN_KERNEL=1``,
+:mod:`jaxcutin.lateral_evidence.kernel`), its outputs checked bit for bit against the XLA
+filter's.
 
 ``--window`` times the bare filters on random evidence instead, the DBN's window filter
 (vmapped ``window_update``) against the batched reformulation
@@ -70,8 +73,16 @@ def _cases(n: int, name: str):
     return scn, m, api._with_protocol(cases, "jrc")
 
 
-def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
+def _kernel(on: bool) -> None:
+    """The DBN's filter kernel on or off for the programs traced from now on."""
+    os.environ["JAXCUTIN_KERNEL"] = "1" if on else "0"
+    engine._COMPILED.clear()
+    jax.clear_caches()
+
+
+def bench_cases(n: int, runs: int, prepass: bool, kernel: bool = False) -> list[dict]:
     rows = []
+    _kernel(False)
     for name in ("CC_human_driver", "DBN"):
         scn, m, cases = _cases(n, name)
         static = scn.static(cases)
@@ -84,6 +95,20 @@ def bench_cases(n: int, runs: int, prepass: bool) -> list[dict]:
         label = name if m.prepass is None else f"{name}, no shared tracks"
         rows.append({"what": label, "compile_s": compile_s, "run_s": run_s,
                      "ns": 1e9 * run_s / (n * steps)})
+        if kernel and m.prepass is not None:  # the same with the filter kernel
+            want = execute()
+            _kernel(True)
+            t0 = time.perf_counter()
+            fast = engine.prepare(scn, m, cases, m.params_cls(), share=False)
+            compile_s = time.perf_counter() - t0
+            got = fast()
+            assert all(np.asarray(want[k]).tobytes() == np.asarray(got[k]).tobytes()
+                       for k in want), "the kernel's outputs differ"
+            run_s = median_s(lambda ex=fast: ex(), runs)
+            rows.append({"what": f"{name}, no shared tracks, filter kernel (bit for bit)",
+                         "compile_s": compile_s, "run_s": run_s,
+                         "ns": 1e9 * run_s / (n * steps)})
+            _kernel(False)
         if m.prepass_key is not None:  # the tracks differ; their binned readings repeat
             engine._COMPILED.clear()
             t0 = time.perf_counter()
@@ -154,6 +179,8 @@ def main() -> None:
     ap.add_argument("--cases", default="4096,65536", help="batch sizes, comma-separated")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--prepass", action="store_true", help="also the DBN's pre-pass alone")
+    ap.add_argument("--kernel", action="store_true",
+                    help="also the DBN with the opt-in filter kernel (JAXCUTIN_KERNEL=1)")
     ap.add_argument("--window", action="store_true", help="the bare filters instead")
     ap.add_argument("--slices", type=int, default=366)
     a = ap.parse_args()
@@ -166,7 +193,7 @@ def main() -> None:
     print("| cases | what | compile | run (median) | ns per case-step | x CC_human_driver |")
     print("| --- | --- | --- | --- | --- | --- |")
     for n in (int(x) for x in a.cases.split(",")):
-        for r in bench_cases(n, a.runs, a.prepass):
+        for r in bench_cases(n, a.runs, a.prepass, a.kernel):
             print(f"| {n:,} | {r['what']} | {r['compile_s']:.1f} s | {r['run_s']:.3f} s | "
                   f"{r['ns']:.0f} | {r['x_cc']:.1f} |", flush=True)
     print(f"{load()} (end)")

@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import ops
+from ..lateral_evidence import batched, kernel
 from ..lateral_evidence import le_network as le
 from . import cc_human_driver as cc
 from .base import Check, Obs, SafetyModel, ego_ahead, lat_gap_m
@@ -180,15 +181,35 @@ def prepass(p: DBNParams, track) -> LEPre:
         p_le, restarted = jax.lax.scan(last_k, (zeros, zeros, jnp.int32(0)), (e_d, e_v))[1]
         return LEPre(p_le, jnp.cumsum(restarted.astype(jnp.int32)))
 
-    def window(w, xs):
-        started, ed, ev = xs
-        w, p_le = le.window_update(sup, c, w, started, ed, ev, factors)
-        return w, (p_le, w.restarted)
+    def window_filter(e_d, e_v, p2, p1):
+        def window(w, xs):
+            started, ed, ev = xs
+            w, p_le = le.window_update(sup, c, w, started, ed, ev, (p2, p1))
+            return w, (p_le, w.restarted)
 
-    started = jnp.arange(e_d.shape[0]) > 0
-    _, (p_le, restarted) = jax.lax.scan(window, le.window_start(sup, dtype),
-                                        (started, e_d, e_v))
+        started = jnp.arange(e_d.shape[0]) > 0
+        return jax.lax.scan(window, le.window_start(sup, dtype), (started, e_d, e_v))[1]
+
+    fast = _kernel_tables(p) if dtype == jnp.float64 else None
+    if fast is not None:  # vmapped over 128 cases or more: one compiled loop per case
+        window_filter = kernel.case_filter(fast, window_filter)
+    p_le, restarted = window_filter(e_d, e_v, *factors)
     return LEPre(p_le, jnp.cumsum(restarted.astype(jnp.int32)))
+
+
+def _kernel_tables(p: DBNParams):
+    """The filter kernel's tables (:mod:`~jaxcutin.lateral_evidence.kernel`), or None
+    where it is not used (not opted in, several devices, tables without its structure)."""
+    if not kernel.enabled() or jax.local_device_count() > 1:
+        return None
+    return _fast_tables(float(p.dy0_sigma_m), float(p.v_sigma_mps),
+                        float(p.v_process_sigma_mps))
+
+
+@functools.lru_cache(maxsize=16)
+def _fast_tables(dy0_sigma_m: float, v_sigma_mps: float, v_process_sigma_mps: float):
+    c, sup = tables(dy0_sigma_m, v_sigma_mps, v_process_sigma_mps)
+    return batched.fast_tables(jax.tree.map(np.asarray, c), sup, GRID)
 
 
 def prepass_key(p: DBNParams, track):

@@ -1,0 +1,174 @@
+"""numba code of :mod:`jaxcutin.lateral_evidence.kernel` (imported only where it is used:
+numba takes about half a second to import). Top-level functions, so that numba's cache
+(``cache=True``, beside this file) keeps their machine code between processes."""
+
+import functools
+
+import numba
+import numpy as np
+from numba import types
+
+from .batched import COLS, ROWS
+
+LANES = 8  # XLA's strided accumulators of a float64 window sum
+
+i64, f64 = np.int64, np.float64
+njit = functools.partial(numba.njit, cache=True, error_model="numpy", fastmath=False)
+
+
+@njit(inline="always")
+def tree(a0, a1, a2, a3, a4, a5, a6, a7):
+    """XLA's CPU halving of its 8 strided accumulators."""
+    return ((a0 + a4) + (a2 + a6)) + ((a1 + a5) + (a3 + a7))
+
+
+@njit(inline="always")
+def sum36(x):
+    """XLA's CPU sum of the 36 cells: 8 strided accumulators, in cell order."""
+    a0, a1, a2, a3 = x[0], x[1], x[2], x[3]
+    a4, a5, a6, a7 = x[4], x[5], x[6], x[7]
+    for m in range(8, ROWS * COLS, 8):
+        a0 = a0 + x[m]
+        a1 = a1 + x[m + 1]
+        a2 = a2 + x[m + 2]
+        a3 = a3 + x[m + 3]
+        if m + 4 < ROWS * COLS:
+            a4 = a4 + x[m + 4]
+            a5 = a5 + x[m + 5]
+            a6 = a6 + x[m + 6]
+            a7 = a7 + x[m + 7]
+    return tree(a0, a1, a2, a3, a4, a5, a6, a7)
+
+
+@njit(inline="always")
+def sum9(x, start):
+    """The sum of the last 9 cells (a 3-row support) with their first cell on
+    accumulator ``start``: that one adds the first and the last cell."""
+    b = (ROWS - 3) * COLS
+    v0, v1, v2, v3 = x[b], x[b + 1], x[b + 2], x[b + 3]
+    v4, v5, v6, v7, v8 = x[b + 4], x[b + 5], x[b + 6], x[b + 7], x[b + 8]
+    v0 = v0 + v8
+    # accumulator (start + m) % 8 holds v_m: rotate so that a_q is the lane q
+    r = start % LANES
+    if r == 0:
+        return tree(v0, v1, v2, v3, v4, v5, v6, v7)
+    if r == 3:
+        return tree(v5, v6, v7, v0, v1, v2, v3, v4)
+    if r == 6:
+        return tree(v2, v3, v4, v5, v6, v7, v0, v1)
+    if r == 1:
+        return tree(v7, v0, v1, v2, v3, v4, v5, v6)
+    if r == 4:
+        return tree(v4, v5, v6, v7, v0, v1, v2, v3)
+    if r == 7:
+        return tree(v1, v2, v3, v4, v5, v6, v7, v0)
+    if r == 2:
+        return tree(v6, v7, v0, v1, v2, v3, v4, v5)
+    return tree(v3, v4, v5, v6, v7, v0, v1, v2)  # r == 5
+
+
+@njit(inline="always")
+def window_sum(x, e, top):
+    if e == 0:
+        return sum36(x)
+    if e > top:
+        return sum9(x, 3 * (e - top))
+    return sum9(x, 0)
+
+
+@njit
+def run(e_d, e_v, p2, p1, ld0, ld3, lv3, walk, wtab, v_zero, p_le, restarted):
+    """The window filter of every case (rows of ``e_d``, ``e_v``) into ``p_le`` and
+    ``restarted``; ``wtab``: :func:`jaxcutin.lateral_evidence.kernel.move_weights`."""
+    n, slices = e_d.shape
+    n_v, n_dm = wtab.shape[1], ld3.shape[0]
+    top = n_dm - 10
+    cells = np.zeros(ROWS * COLS)
+    moved = np.zeros(ROWS * COLS)
+    post = np.zeros(ROWS * COLS)
+    lik = np.zeros(ROWS * COLS)
+    work = np.zeros(ROWS * COLS)
+    p_lo = np.zeros(ROWS)
+    p_hi = np.zeros(ROWS)
+    q = np.zeros(ROWS + 1)
+    ld = np.zeros(ROWS)
+    for i in range(n):
+        e_o, v_o = 0, 0
+        for t in range(slices):
+            en, vn = e_d[i, t], e_v[i, t]
+            if t == 0:
+                for m in range(ROWS * COLS):
+                    post[m] = 1.0  # the uniform prior
+            else:
+                for j in range(COLS):  # the move of the old window's column j
+                    vi = v_o + j
+                    for r in range(ROWS):
+                        c = cells[r * COLS + j]
+                        w = wtab[e_o + r, vi]
+                        p_lo[r] = c * (1 - w)
+                        p_hi[r] = c * w
+                    q[0] = p_lo[0]
+                    for s in range(1, ROWS):
+                        q[s] = p_hi[s - 1] + p_lo[s]
+                    q[ROWS] = p_hi[ROWS - 1]
+                    f = (vi - v_zero) // 10
+                    shift = en - e_o - f
+                    for r in range(ROWS):
+                        k = r + shift
+                        ok = -2 <= shift <= 3 and 0 <= k <= ROWS
+                        moved[r * COLS + j] = q[k] if ok else 0.0
+                    if en == 0 and e_o == 0:  # the grid's lower end, in row order
+                        if f == -1:
+                            moved[j] = p_lo[0] + p_lo[1]
+                        elif f == -2:
+                            moved[j] = (p_lo[0] + p_lo[1]) + p_lo[2]
+                for r in range(ROWS):  # the V walk, its three terms in column order
+                    for k in range(COLS):
+                        b = vn + k
+                        post[r * COLS + k] = (
+                            moved[r * COLS] * walk[v_o * n_v + b]
+                            + moved[r * COLS + 1] * walk[(v_o + 1) * n_v + b]
+                            + moved[r * COLS + 2] * walk[(v_o + 2) * n_v + b])
+            for r in range(ROWS):
+                if en > 0:
+                    ld[r] = ld3[en, r - (ROWS - 3)] if r >= ROWS - 3 else 0.0
+                else:
+                    ld[r] = ld0[r]
+            for r in range(ROWS):
+                for k in range(COLS):
+                    m = r * COLS + k
+                    lik[m] = ld[r] * lv3[vn, k]
+                    post[m] = post[m] * lik[m]
+            total = window_sum(post, en, top)
+            lik_total = window_sum(lik, en, top)
+            has_mass = total > 0
+            inv = 1.0 / (total if has_mass else lik_total)
+            for r in range(ROWS):
+                row = (r if (en == 0 or r < ROWS - 3) else en + r)
+                for k in range(COLS):
+                    m = r * COLS + k
+                    post[m] = (post[m] if has_mass else lik[m]) * inv
+                    work[m] = post[m] * min(p2[i, row] * p1[i, vn + k], 1.0)
+            p_le[i, t] = window_sum(work, en, top)
+            restarted[i, t] = not has_mass
+            for m in range(ROWS * COLS):
+                cells[m] = post[m]
+            e_o, v_o = en, vn
+
+
+ptr = types.CPointer(types.voidptr)
+
+
+@numba.cfunc(types.void(ptr, ptr), cache=True, error_model="numpy")
+def custom_call(out, ins):
+    """XLA's original CPU custom call: ``out``, ``ins``: the buffers' addresses, in the
+    order of :func:`jaxcutin.lateral_evidence.kernel.run`'s operands."""
+    dims = numba.carray(ins[0], (7,), i64)  # n, slices, n_dy0, n_v, n_dm, n_vm, v_zero
+    n, slices, n_d, n_v, n_dm, n_vm = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
+    run(numba.carray(ins[1], (n, slices), np.int32),
+        numba.carray(ins[2], (n, slices), np.int32),
+        numba.carray(ins[3], (n, n_d), f64), numba.carray(ins[4], (n, n_v), f64),
+        numba.carray(ins[5], (ROWS,), f64), numba.carray(ins[6], (n_dm, 3), f64),
+        numba.carray(ins[7], (n_vm, 3), f64), numba.carray(ins[8], (n_v * n_v,), f64),
+        numba.carray(ins[9], (n_d, n_v), f64), dims[6],
+        numba.carray(out[0], (n, slices), f64), numba.carray(out[1], (n, slices), np.bool_))

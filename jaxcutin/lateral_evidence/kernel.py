@@ -1,0 +1,126 @@
+"""The moving-window filter as one compiled loop per case: an XLA custom call (numba).
+Opt-in: ``JAXCUTIN_KERNEL=1`` (and numba installed: ``pip install numba``).
+
+The DBN's pre-pass filters every case's lateral readings slice by slice. In XLA that is
+some 20 kernels a slice over a chunk of 128 cases, with gathers of the move table (about
+1.1 to 1.3 us per case-slice on this project's 2-core CPU). Here it is a scalar loop per
+case (numba, compiled once and cached beside its source), called from inside the jitted
+program as an XLA CPU custom call, so the engine's programs stay whole.
+
+The arithmetic is :mod:`jaxcutin.lateral_evidence.batched`'s, operation for operation (that
+module documents why each step gives the window filter's bits: the window anchored at the
+reading, the move table's weights in float64 (here a host table of them, computed with the
+same IEEE operations), the walk's three terms in column order, XLA's strided window sums,
+the normalisation by a reciprocal). So the results are the vmapped window filter's to the
+last bit, float64 only, for vmapped chunks of at least 128 cases (below that XLA's own loops
+give other last bits: such batches, float32 runs, the K-slice network, several devices and
+derivatives keep the XLA filter). numba compiles without fast-math: no contraction into
+FMA, no reassociation.
+
+Why opt-in (docs/development.md, 2026-12-24, late): numba's first compile takes about 15 s
+in a fresh environment; the custom call uses XLA's original (untyped) custom-call API, which
+this jaxlib (0.10.2) still runs but logs as deprecated (one ``custom_call_thunk.cc`` error
+line per compile); and programs holding it are compiled, not exported
+(:mod:`jaxcutin.engine`).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .batched import FastTables
+
+TARGET = "jaxcutin_le_window_filter"
+MIN_CASES = 128  # vmapped chunks below this keep the XLA filter (its bits differ below 128)
+
+
+def enabled() -> bool:
+    """Whether the DBN's pre-pass uses the kernel: ``JAXCUTIN_KERNEL=1`` and numba
+    importable (a clear error otherwise)."""
+    if os.environ.get("JAXCUTIN_KERNEL", "") in ("", "0"):
+        return False
+    if _compiled() is None:
+        raise RuntimeError("JAXCUTIN_KERNEL=1 needs numba: pip install numba")
+    return True
+
+
+@functools.cache
+def _compiled():
+    """The custom call, registered with XLA (None where numba is missing)."""
+    try:
+        from ._numba_filter import custom_call as fn
+    except ImportError:
+        return None
+    capsule_new = ctypes.pythonapi.PyCapsule_New
+    capsule_new.restype = ctypes.py_object
+    capsule_new.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
+    capsule = capsule_new(fn.address, b"xla._CUSTOM_CALL_TARGET", None)
+    jax.ffi.register_ffi_target(TARGET, capsule, platform="cpu", api_version=0)
+    return fn
+
+
+def move_weights(t: FastTables) -> np.ndarray:
+    """``w[g, j]``: the move table's upper weight for grid row ``g`` at V state ``j``,
+    with :mod:`~jaxcutin.lateral_evidence.batched`'s float64 operations (IEEE, so numpy's
+    give XLA's bits)."""
+    g = np.arange(t.n_dy0, dtype=np.float64)[:, None]
+    j = np.arange(t.n_v, dtype=np.float64)[None, :]
+    dy0_i = (g - t.dy0_zero) / 10.0
+    vdt = ((j - t.v_zero) / 10.0) * t.dt
+    pos = np.clip(((dy0_i + vdt) - t.dy0_lo) / t.step, 0, t.n_dy0 - 1)
+    w = np.clip(pos - np.floor(pos + 1e-9), 0.0, 1.0)
+    return np.where(np.abs(w) < 1e-9, 0.0, w)
+
+
+def run(t: FastTables, e_d, e_v, p2, p1):
+    """P(LE) and the restarts of every slice of every case: ``e_*`` ``(n, slices)``
+    int32, ``p2`` ``(n, n_dy0)``, ``p1`` ``(n, n_v)`` float64; two ``(n, slices)``
+    arrays. Inside jit it is one custom call."""
+    if _compiled() is None:
+        raise RuntimeError("the filter kernel needs numba: pip install numba")
+    n_dm, n_vm = t.ld3.shape[0], t.lv3.shape[0]
+    n, slices = e_d.shape
+    dims = np.array([n, slices, t.n_dy0, t.n_v, n_dm, n_vm, t.v_zero], np.int64)
+    out = (jax.ShapeDtypeStruct((n, slices), jnp.float64),
+           jax.ShapeDtypeStruct((n, slices), jnp.bool_))
+    call = jax.ffi.ffi_call(TARGET, out, custom_call_api_version=1, vmap_method="sequential")
+    tables = (t.ld0, t.ld3, t.lv3, t.walk, move_weights(t))
+    return call(jnp.asarray(dims), e_d.astype(jnp.int32),
+                e_v.astype(jnp.int32), p2.astype(jnp.float64), p1.astype(jnp.float64),
+                *(jnp.asarray(a, jnp.float64) for a in tables))
+
+
+def case_filter(t: FastTables, reference):
+    """``fn(e_dy0, e_v, p2, p1) -> (P(LE), restarted)`` of one case's slices (1-D
+    arrays), as :func:`~jaxcutin.lateral_evidence.batched.case_filter`: vmapped over at
+    least :data:`MIN_CASES` cases it is one :func:`run`; otherwise, and differentiated
+    (tuning), it is ``reference``, the per-case window filter it equals bit for bit."""
+
+    @jax.custom_batching.custom_vmap
+    def batched(e_dy0, e_v, p2, p1):
+        return reference(e_dy0, e_v, p2, p1)
+
+    @batched.def_vmap
+    def _rule(axis_size, in_batched, e_dy0, e_v, p2, p1):
+        if axis_size < MIN_CASES:
+            axes = tuple(0 if b else None for b in in_batched)
+            return jax.vmap(reference, in_axes=axes)(e_dy0, e_v, p2, p1), (True, True)
+        args = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                for x, b in zip((e_dy0, e_v, p2, p1), in_batched, strict=True)]
+        return run(t, *args), (True, True)
+
+    @jax.custom_jvp
+    def fn(e_dy0, e_v, p2, p1):
+        return batched(e_dy0, e_v, p2, p1)
+
+    @fn.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(reference, primals, tangents)
+
+    return fn
