@@ -25,11 +25,21 @@ def test_the_kernel_is_off_unless_asked_for(monkeypatch):
     assert not kernel.enabled()
 
 
-def test_asking_for_it_without_numba_is_a_clear_error(monkeypatch):
+def test_asking_for_it_without_numba_is_a_clear_error(monkeypatch, capsys, tmp_path):
     monkeypatch.setenv("JAXCUTIN_KERNEL", "1")
     monkeypatch.setattr(kernel, "_compiled", lambda: None)
-    with pytest.raises(RuntimeError, match="JAXCUTIN_KERNEL=1 needs numba: pip install numba"):
+    with pytest.raises(RuntimeError, match=r"JAXCUTIN_KERNEL=1 needs numba \(pip install"):
         kernel.enabled()
+    # the command line says so before anything compiles, without a traceback
+    from jaxcutin import cli
+
+    monkeypatch.setattr(engine, "prepare", None)  # nothing may run
+    out = tmp_path / "out"
+    assert cli.main(["sweep", "--range", "low", "--models", "DBN", "--out", str(out)]) == 2
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert "jaxcutin sweep: error: JAXCUTIN_KERNEL=1 needs numba" in err
+    assert "Traceback" not in err
 
 
 @pytest.fixture

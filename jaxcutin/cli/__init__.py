@@ -78,6 +78,16 @@ def _version_text() -> str:
     return f"jaxcutin {__version__}; {where}"
 
 
+def _check_kernel() -> None:
+    """``JAXCUTIN_KERNEL=1`` without numba: a usage error before anything compiles."""
+    from ..lateral_evidence import kernel
+
+    try:
+        kernel.enabled()
+    except RuntimeError as e:
+        raise UsageError(str(e)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.no_cache:
@@ -85,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
         _config.configure_cache(enabled=False)
     try:
+        _check_kernel()
         if args.command == "export":
             from .. import export
 

@@ -46,7 +46,8 @@ def enabled() -> bool:
     if os.environ.get("JAXCUTIN_KERNEL", "") in ("", "0"):
         return False
     if _compiled() is None:
-        raise RuntimeError("JAXCUTIN_KERNEL=1 needs numba: pip install numba")
+        raise RuntimeError("JAXCUTIN_KERNEL=1 needs numba (pip install 'jaxcutin[kernel]' or "
+                           "pip install numba); unset it or set it to 0 for the XLA filter")
     return True
 
 
