@@ -19,20 +19,35 @@ DBN = jaxcutin.models.get("DBN")
 
 
 def test_the_kernel_is_off_unless_asked_for(monkeypatch):
-    monkeypatch.delenv("JAXCUTIN_KERNEL", raising=False)
-    assert not kernel.enabled()
-    monkeypatch.setenv("JAXCUTIN_KERNEL", "0")
-    assert not kernel.enabled()
+    for value in (None, "0", "1", "yes"):
+        if value is None:
+            monkeypatch.delenv("JAXCUTIN_KERNEL", raising=False)
+        else:
+            monkeypatch.setenv("JAXCUTIN_KERNEL", value)
+        kernel.reset()
+        if value == "yes":
+            with pytest.raises(RuntimeError, match="JAXCUTIN_KERNEL must be 0 or 1.*'yes'"):
+                kernel.requested()
+        else:
+            assert kernel.requested() == (value == "1")
+    kernel.reset()
 
 
 def test_asking_for_it_without_numba_is_a_clear_error(monkeypatch, capsys, tmp_path):
+    import importlib.util
+
     monkeypatch.setenv("JAXCUTIN_KERNEL", "1")
     monkeypatch.setattr(kernel, "_compiled", lambda: None)
+    kernel.reset()
     with pytest.raises(RuntimeError, match=r"JAXCUTIN_KERNEL=1 needs numba \(pip install"):
         kernel.enabled()
+    kernel.reset()
     # the command line says so before anything compiles, without a traceback
     from jaxcutin import cli
 
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "numba" else find_spec(name, *a))
     monkeypatch.setattr(engine, "prepare", None)  # nothing may run
     out = tmp_path / "out"
     assert cli.main(["sweep", "--range", "low", "--models", "DBN", "--out", str(out)]) == 2
@@ -42,15 +57,21 @@ def test_asking_for_it_without_numba_is_a_clear_error(monkeypatch, capsys, tmp_p
     assert "Traceback" not in err
 
 
-@pytest.fixture
-def kernel_on(monkeypatch):
-    """The kernel for this test (programs traced anew before and after)."""
-    pytest.importorskip("numba")
+def _switch(monkeypatch, on: bool) -> None:
+    """The kernel on or off for the programs traced from now on."""
+    monkeypatch.setenv("JAXCUTIN_KERNEL", "1" if on else "0")
     monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
     jax.clear_caches()
-    monkeypatch.setenv("JAXCUTIN_KERNEL", "1")
-    yield
+    kernel.reset()
+
+
+@pytest.fixture
+def switch(monkeypatch):
+    """:func:`_switch` for this test; the process's own setting again after it."""
+    pytest.importorskip("numba")
+    yield lambda on: _switch(monkeypatch, on)
     jax.clear_caches()
+    kernel.reset()
 
 
 def _evidence(n: int, k: int, seed: int = 5):
@@ -114,21 +135,16 @@ def _outputs(share, n=384):
 
 
 @pytest.mark.slow  # four DBN programs
-def test_the_dbn_with_the_kernel_gives_every_output_bit_for_bit(monkeypatch):
+def test_the_dbn_with_the_kernel_gives_every_output_bit_for_bit(switch, monkeypatch):
     """Every case its own filter (384 cases: three chunks of 128) and the filter shared by
     readings, with the kernel and without: the same bytes; the kernel did run."""
-    pytest.importorskip("numba")
+    switch(False)
     want = {share: _outputs(share) for share in (False, True)}
     calls = []
     real = kernel.run
     monkeypatch.setattr(kernel, "run", lambda *a: calls.append(a[1].shape) or real(*a))
-    monkeypatch.setattr(engine, "_COMPILED", engine._Programs())
-    jax.clear_caches()
-    monkeypatch.setenv("JAXCUTIN_KERNEL", "1")
-    try:
-        got = {share: _outputs(share) for share in (False, True)}
-    finally:
-        jax.clear_caches()
+    switch(True)
+    got = {share: _outputs(share) for share in (False, True)}
     assert calls and all(shape[0] == 128 for shape in calls)
     for share in want:
         assert want[share].keys() == got[share].keys()
@@ -137,8 +153,9 @@ def test_the_dbn_with_the_kernel_gives_every_output_bit_for_bit(monkeypatch):
 
 
 @pytest.mark.slow
-def test_small_batches_and_derivatives_keep_the_xla_filter(kernel_on, monkeypatch):
-    """Below 128 cases, and under jax.grad (tuning), the pre-pass is the XLA filter's."""
+def test_small_batches_one_track_and_derivatives_keep_the_xla_filter(switch, monkeypatch):
+    """Below 128 cases, one track under many parameter sets, and under jax.grad (tuning),
+    the pre-pass is the XLA filter's; 256 tracks run the kernel, to the same bits."""
     calls = []
     real = kernel.run
     monkeypatch.setattr(kernel, "run", lambda *a: calls.append(a[1].shape) or real(*a))
@@ -147,19 +164,30 @@ def test_small_batches_and_derivatives_keep_the_xla_filter(kernel_on, monkeypatc
     static = CUT_IN.static(cases)
     track = jax.vmap(lambda c: CUT_IN.lateral_track(c, static))(cases)
 
-    def mean_p(x, n):
+    def p_all(x, n):  # n tracks, one parameter set
         q = dbn.DBNParams(s_v=x[0], m_v=x[1], s_o=x[2], m_o=x[3])
         t = jax.tree.map(lambda a: jnp.resize(a, (n,) + a.shape[1:]), track)
-        return jax.vmap(lambda tr: dbn.prepass(q, tr).p_le)(t).mean()
+        return jax.vmap(lambda tr: dbn.prepass(q, tr).p_le)(t)
+
+    def mean_p(x, n):
+        return p_all(x, n).mean()
+
+    def one_track(xs):  # one track, a parameter set per row of xs
+        t = jax.tree.map(lambda a: a[0], track)
+        return jax.vmap(lambda x: dbn.prepass(dbn.DBNParams(s_v=x), t).p_le)(xs)
 
     x = jnp.array([p.s_v, p.m_v, p.s_o, p.m_o])
-    jax.jit(mean_p, static_argnums=1)(x, 64)
-    assert calls == []  # 64 cases
-    g_on = jax.jit(jax.grad(mean_p), static_argnums=1)(x, 256)
-    assert calls == []  # derivatives: the reference
-    jax.jit(mean_p, static_argnums=1)(x, 256)
-    assert calls  # and 256 cases forward: the kernel
-    jax.clear_caches()
-    monkeypatch.setenv("JAXCUTIN_KERNEL", "0")
-    g_off = jax.jit(jax.grad(mean_p), static_argnums=1)(x, 256)
-    assert np.asarray(g_on).tobytes() == np.asarray(g_off).tobytes()
+    xs = p.s_v * jnp.linspace(0.9, 1.1, 256)
+    runs = {}
+    for on in (True, False):
+        switch(on)
+        runs[on] = [jax.jit(p_all, static_argnums=1)(x, 64),
+                    jax.jit(jax.grad(mean_p), static_argnums=1)(x, 256),
+                    jax.jit(one_track)(xs)]
+        if on:
+            assert calls == []  # 64 cases, derivatives, one track's readings
+        runs[on].append(jax.jit(p_all, static_argnums=1)(x, 256))
+        if on:
+            assert calls  # and 256 tracks forward: the kernel
+    for a, b in zip(runs[True], runs[False], strict=True):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()

@@ -83,7 +83,7 @@ def _check_kernel() -> None:
     from ..lateral_evidence import kernel
 
     try:
-        kernel.enabled()
+        kernel.check()
     except RuntimeError as e:
         raise UsageError(str(e)) from None
 

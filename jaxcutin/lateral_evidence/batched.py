@@ -5,8 +5,9 @@ than the vmapped :func:`~jaxcutin.lateral_evidence.le_network.window_update` the
 runs (0.74x to 1.09x over three runs at 128 and 1,024 cases per batch; docs/development.md,
 2026-12-16). Its tables (:func:`fast_tables`) and its arithmetic, operation for operation,
 are those of the opt-in filter kernel (:mod:`jaxcutin.lateral_evidence.kernel`: the same
-steps as a scalar loop per case, 2.5 to 3x faster); kept, tested bit for bit, as the exact
-element-wise form of that filter (a GPU would run it with the cases on its lanes).
+steps as a scalar loop per case, 2 to 3.5x faster than the XLA filter); kept, tested bit
+for bit, as the exact element-wise form of that filter (a GPU would run it with the cases
+on its lanes).
 ``python sweeps/bench_le_filter.py --window`` times the two side by side.
 
 The vmapped window filter does per case and slice a gathered ``(3, 12, 12)`` block of

@@ -13,11 +13,16 @@ reading, the move table's weights in float64 (here a host table of them, compute
 same IEEE operations), the walk's three terms in column order, XLA's strided window sums,
 the normalisation by a reciprocal). So the results are the vmapped window filter's to the
 last bit, float64 only, for vmapped chunks of at least 128 cases (below that XLA's own loops
-give other last bits: such batches, float32 runs, the K-slice network, several devices and
-derivatives keep the XLA filter). numba compiles without fast-math: no contraction into
-FMA, no reassociation.
+give other last bits: such batches, one track's readings under many parameter sets,
+float32 runs, the K-slice network, other noise levels than the tables the kernel knows,
+several devices, other backends than the CPU and derivatives keep the XLA filter). numba
+compiles without fast-math: no contraction into FMA, no reassociation. The equal bits rest
+on how XLA's CPU backend orders a window's sum in this jaxlib under jaxcutin's
+``--xla_cpu_max_isa=AVX``: tests/test_kernel.py checks it; another jaxlib or CPU
+architecture should pass that test before the kernel is relied on. Whether the kernel is
+used is decided once a process, at its first DBN program.
 
-Why opt-in (docs/development.md, 2026-12-24, late): numba's first compile takes about 15 s
+Why opt-in (docs/development.md, 2026-12-24, late): numba's first compile takes about 20 s
 in a fresh environment; the custom call uses XLA's original (untyped) custom-call API, which
 this jaxlib (0.10.2) still runs but logs as deprecated (one ``custom_call_thunk.cc`` error
 line per compile); and programs holding it are compiled, not exported
@@ -40,23 +45,56 @@ TARGET = "jaxcutin_le_window_filter"
 MIN_CASES = 128  # vmapped chunks below this keep the XLA filter (its bits differ below 128)
 
 
+def requested() -> bool:
+    """``JAXCUTIN_KERNEL``: ``1`` asks for the kernel, unset or ``0`` does not; anything
+    else is an error (numba is not imported here)."""
+    value = os.environ.get("JAXCUTIN_KERNEL", "").strip()
+    if value not in ("", "0", "1"):
+        raise RuntimeError(f"JAXCUTIN_KERNEL must be 0 or 1 (unset: 0); got {value!r}")
+    return value == "1"
+
+
+def check() -> None:
+    """A clear error where the kernel is asked for but cannot run (numba missing), before
+    anything compiles; numba itself is imported only when a DBN program is traced."""
+    import importlib.util
+
+    if requested() and importlib.util.find_spec("numba") is None:
+        raise RuntimeError(_NO_NUMBA)
+
+
+_NO_NUMBA = ("JAXCUTIN_KERNEL=1 needs numba (pip install 'jaxcutin[kernel]' or pip install "
+             "numba); unset it or set it to 0 for the XLA filter")
+
+
+@functools.cache
 def enabled() -> bool:
-    """Whether the DBN's pre-pass uses the kernel: ``JAXCUTIN_KERNEL=1`` and numba
-    importable (a clear error otherwise)."""
-    if os.environ.get("JAXCUTIN_KERNEL", "") in ("", "0"):
+    """Whether the DBN's pre-pass uses the kernel in this process: ``JAXCUTIN_KERNEL=1``
+    (:func:`requested`), numba importable, a CPU backend. Decided once, at the first DBN
+    program (programs traced before and after must agree; :func:`reset` for tests)."""
+    if not requested() or jax.default_backend() != "cpu":
         return False
     if _compiled() is None:
-        raise RuntimeError("JAXCUTIN_KERNEL=1 needs numba (pip install 'jaxcutin[kernel]' or "
-                           "pip install numba); unset it or set it to 0 for the XLA filter")
+        raise RuntimeError(f"{_NO_NUMBA} ({_IMPORT_ERROR[0]})")
     return True
+
+
+def reset() -> None:
+    """Decide :func:`enabled` anew (tests that switch the kernel clear JAX's caches and
+    the engine's programs too)."""
+    enabled.cache_clear()
+
+
+_IMPORT_ERROR = [""]
 
 
 @functools.cache
 def _compiled():
-    """The custom call, registered with XLA (None where numba is missing)."""
+    """The custom call, registered with XLA (None where numba does not import)."""
     try:
         from ._numba_filter import custom_call as fn
-    except ImportError:
+    except ImportError as e:
+        _IMPORT_ERROR[0] = f"{type(e).__name__}: {e}"
         return None
     capsule_new = ctypes.pythonapi.PyCapsule_New
     capsule_new.restype = ctypes.py_object
@@ -84,7 +122,7 @@ def run(t: FastTables, e_d, e_v, p2, p1):
     int32, ``p2`` ``(n, n_dy0)``, ``p1`` ``(n, n_v)`` float64; two ``(n, slices)``
     arrays. Inside jit it is one custom call."""
     if _compiled() is None:
-        raise RuntimeError("the filter kernel needs numba: pip install numba")
+        raise RuntimeError(f"{_NO_NUMBA} ({_IMPORT_ERROR[0]})")
     n_dm, n_vm = t.ld3.shape[0], t.lv3.shape[0]
     n, slices = e_d.shape
     dims = np.array([n, slices, t.n_dy0, t.n_v, n_dm, n_vm, t.v_zero], np.int64)
@@ -100,8 +138,9 @@ def run(t: FastTables, e_d, e_v, p2, p1):
 def case_filter(t: FastTables, reference):
     """``fn(e_dy0, e_v, p2, p1) -> (P(LE), restarted)`` of one case's slices (1-D
     arrays), as :func:`~jaxcutin.lateral_evidence.batched.case_filter`: vmapped over at
-    least :data:`MIN_CASES` cases it is one :func:`run`; otherwise, and differentiated
-    (tuning), it is ``reference``, the per-case window filter it equals bit for bit."""
+    least :data:`MIN_CASES` cases' readings it is one :func:`run`; otherwise, and
+    differentiated (tuning), it is ``reference``, the per-case window filter it equals bit
+    for bit."""
 
     @jax.custom_batching.custom_vmap
     def batched(e_dy0, e_v, p2, p1):
@@ -109,7 +148,9 @@ def case_filter(t: FastTables, reference):
 
     @batched.def_vmap
     def _rule(axis_size, in_batched, e_dy0, e_v, p2, p1):
-        if axis_size < MIN_CASES:
+        # below 128 cases, or one track's readings for many parameter sets, XLA's own
+        # filter gives other last bits than its batched form (and the kernel)
+        if axis_size < MIN_CASES or not (in_batched[0] and in_batched[1]):
             axes = tuple(0 if b else None for b in in_batched)
             return jax.vmap(reference, in_axes=axes)(e_dy0, e_v, p2, p1), (True, True)
         args = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
