@@ -48,23 +48,11 @@ def sum9(x, start):
     v0, v1, v2, v3 = x[b], x[b + 1], x[b + 2], x[b + 3]
     v4, v5, v6, v7, v8 = x[b + 4], x[b + 5], x[b + 6], x[b + 7], x[b + 8]
     v0 = v0 + v8
-    # accumulator (start + m) % 8 holds v_m: rotate so that a_q is the lane q
+    # accumulator (start + m) % 8 holds v_m: accumulator q holds v[(q - start) % 8]
+    v = (v0, v1, v2, v3, v4, v5, v6, v7)
     r = start % LANES
-    if r == 0:
-        return tree(v0, v1, v2, v3, v4, v5, v6, v7)
-    if r == 3:
-        return tree(v5, v6, v7, v0, v1, v2, v3, v4)
-    if r == 6:
-        return tree(v2, v3, v4, v5, v6, v7, v0, v1)
-    if r == 1:
-        return tree(v7, v0, v1, v2, v3, v4, v5, v6)
-    if r == 4:
-        return tree(v4, v5, v6, v7, v0, v1, v2, v3)
-    if r == 7:
-        return tree(v1, v2, v3, v4, v5, v6, v7, v0)
-    if r == 2:
-        return tree(v6, v7, v0, v1, v2, v3, v4, v5)
-    return tree(v3, v4, v5, v6, v7, v0, v1, v2)  # r == 5
+    return tree(v[-r % 8], v[(1 - r) % 8], v[(2 - r) % 8], v[(3 - r) % 8],
+                v[(4 - r) % 8], v[(5 - r) % 8], v[(6 - r) % 8], v[(7 - r) % 8])
 
 
 @njit(inline="always")

@@ -283,12 +283,12 @@ def case_filter(t: FastTables, dtype, reference):
         out = run(t, dtype, *args)
         return tuple(jnp.moveaxis(o, -1, 0) for o in out), (True, True)
 
-    @jax.custom_jvp
-    def fn(e_dy0, e_v, p2, p1):
-        return batched(e_dy0, e_v, p2, p1)
+    return differentiated_as(batched, reference)
 
-    @fn.defjvp
-    def _jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
 
-    return fn
+def differentiated_as(fn, reference):
+    """``fn`` whose derivatives are ``reference``'s (a function it equals bit for bit):
+    tuning differentiates the per-case window filter, whatever form runs forward."""
+    wrapped = jax.custom_jvp(fn)
+    wrapped.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
+    return wrapped

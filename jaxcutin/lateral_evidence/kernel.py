@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batched import FastTables
+from .batched import FastTables, differentiated_as
 
 TARGET = "jaxcutin_le_window_filter"
 MIN_CASES = 128  # vmapped chunks below this keep the XLA filter (its bits differ below 128)
@@ -157,12 +157,4 @@ def case_filter(t: FastTables, reference):
                 for x, b in zip((e_dy0, e_v, p2, p1), in_batched, strict=True)]
         return run(t, *args), (True, True)
 
-    @jax.custom_jvp
-    def fn(e_dy0, e_v, p2, p1):
-        return batched(e_dy0, e_v, p2, p1)
-
-    @fn.defjvp
-    def _jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
-
-    return fn
+    return differentiated_as(batched, reference)
