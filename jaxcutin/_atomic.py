@@ -5,8 +5,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from pathlib import Path
+
+# the names replace_atomic's temporary files get: ".{target}.{8 random characters}.tmp"
+# (tempfile.mkstemp's alphabet); a process killed while writing one leaves it behind
+TEMPORARY = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
 
 
 def umask() -> int:
@@ -34,3 +39,16 @@ def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def remove_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files :func:`replace_atomic` left under ``folder`` (a process
+    killed while writing); only files named as it names them. Call it only while no other
+    process writes into ``folder``. Returns the files removed."""
+    gone = []
+    for p in sorted(Path(folder).rglob(".*.tmp")):
+        if TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink():
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                gone.append(p)
+    return gone

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from . import scenarios
-from ._atomic import replace_atomic, umask
+from ._atomic import remove_temporaries, replace_atomic, umask
 
 
 def check_out_dir(path: str | os.PathLike) -> Path:
@@ -295,12 +295,18 @@ class RunLock:
     single process; the processes of one ``jax.distributed`` run (``count`` > 1) share it,
     each holding ``.jaxcutin.lock.{rank}`` exclusively. A second run into the folder gets
     :class:`OutInUse` naming the holder's process id. The lock files are removed on release
-    (the shared one by the last process that can take it alone)."""
+    (the shared one by the last process that can take it alone).
+
+    ``tidy``: remove the temporary files an interrupted run left in ``out``
+    (:func:`remove_temporaries`) while this process holds it alone: a single process on
+    acquiring (:attr:`removed` lists them), the last process of a ``jax.distributed`` run
+    on releasing (while the run goes on, another process may be writing one)."""
 
     NAME = ".jaxcutin.lock"
 
-    def __init__(self, out, what: str, rank: int = 0, count: int = 1):
+    def __init__(self, out, what: str, rank: int = 0, count: int = 1, tidy: bool = False):
         self.out, self.what, self.rank, self.count = Path(out), what, int(rank), int(count)
+        self.tidy, self.removed = tidy, []
         self._held: list[tuple[int, Path]] = []
 
     def _take(self, path: Path, exclusive: bool) -> None:
@@ -341,6 +347,8 @@ class RunLock:
             self._take(self.out / f"{self.NAME}.{self.rank}", exclusive=True)
         else:
             self._take(self.out / self.NAME, exclusive=True)
+            if self.tidy:
+                self.removed = remove_temporaries(self.out)
         return self
 
     def release(self) -> None:
@@ -350,12 +358,20 @@ class RunLock:
             fd, path = self._held.pop()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # alone now: remove the file
+                if self.tidy and self.count > 1 and path.name == self.NAME:
+                    remove_temporaries(self.out)
                 with contextlib.suppress(OSError):
                     os.unlink(path)
             except BlockingIOError:
                 pass  # other processes of the run still hold it
             finally:
                 os.close(fd)
+
+    def removed_line(self) -> str:
+        """The log's line on :attr:`removed`."""
+        n = len(self.removed)
+        return (f"removed {n} temporary file{'s' * (n != 1)} an interrupted run left: "
+                + ", ".join(p.relative_to(self.out).as_posix() for p in self.removed))
 
     def __enter__(self) -> RunLock:
         return self.acquire()

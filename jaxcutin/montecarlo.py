@@ -305,7 +305,9 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
     run = Run(cases, **settings)
     out = check_out(out, run)
     rank, size = processes()
-    with io.RunLock(out, "Monte Carlo", rank, size):
+    with io.RunLock(out, "Monte Carlo", rank, size, tidy=True) as lock:
+        if lock.removed and progress is not None:
+            progress(lock.removed_line())
         return _montecarlo(run, out, rank, size, progress, bar)
 
 

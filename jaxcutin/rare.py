@@ -814,7 +814,9 @@ def rare(distribution, out=None, models=None, method: str = "ce",
     folder = None if out is None else check_out(out, run)
     if folder is None:
         return _rare(run, None, Store(None), say, simulator)
-    with io.RunLock(folder, "rare-event"):
+    with io.RunLock(folder, "rare-event", tidy=True) as lock:
+        if lock.removed:
+            say(lock.removed_line())
         digest = io.settings_digest(json.loads(json.dumps(run.settings())))
         return _rare(run, folder, Store(folder, digest, say), say, simulator)
 

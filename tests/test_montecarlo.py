@@ -63,9 +63,21 @@ def test_resume_skips_written_chunks_and_equals_a_clean_run(tmp_path, capsys):
     _run(resumed)
     (resumed / "chunks" / "part-00001.parquet").unlink()  # as if killed during chunk 1
     (resumed / "estimate.csv").unlink()
+    # the temporary files a kill during a write leaves: the chunk's, its record's, the
+    # manifest's; a user's own hidden file of another name stays
+    left = [resumed / "chunks" / ".part-00001.parquet.a1b2c3d4.tmp",
+            resumed / "chunks" / "_records" / ".part-00001.json.zz_9y8x7.tmp",
+            resumed / ".manifest.json.q0w9e8r7.tmp"]
+    for p in left:
+        p.write_bytes(b"half")
+    (resumed / ".notes.tmp").write_text("mine")
     said = []
     mc.montecarlo(1500, resumed, progress=said.append, bar=False, models=["RSS"], chunk=500)
-    assert said[0].startswith("resuming: 2 of 3 chunks already written")
+    assert said[0] == ("removed 3 temporary files an interrupted run left: "
+                       ".manifest.json.q0w9e8r7.tmp, chunks/.part-00001.parquet.a1b2c3d4.tmp, "
+                       "chunks/_records/.part-00001.json.zz_9y8x7.tmp"), said
+    assert said[1].startswith("resuming: 2 of 3 chunks already written")
+    (resumed / ".notes.tmp").unlink()
     assert _files(resumed) == _files(clean)
     manifest = json.loads((resumed / "manifest.json").read_text())
     assert manifest["chunks_done"] == [0, 1, 2] and manifest["settings"]["seed"] == 0
@@ -134,6 +146,25 @@ def test_a_second_run_into_a_locked_out_is_refused(tmp_path, capsys, monkeypatch
         with pytest.raises(jaxcutin.io.OutInUse):
             jaxcutin.io.RunLock(out, "Monte Carlo").acquire()  # a single process
     assert not list(out.iterdir())
+
+
+def test_a_jax_distributed_runs_last_process_removes_the_temporaries(tmp_path):
+    """With several processes, a temporary file may be another process's write under way:
+    none is removed on acquiring, and the last process to release removes them."""
+    left = tmp_path / "chunks" / ".part-00003.parquet.abcdefgh.tmp"
+    left.parent.mkdir()
+    left.write_bytes(b"half")
+    first = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", 0, 2, tidy=True).acquire()
+    second = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", 1, 2, tidy=True).acquire()
+    assert first.removed == second.removed == [] and left.exists()
+    first.release()
+    assert left.exists()  # the other process may be writing it
+    second.release()
+    assert not left.exists() and not list(tmp_path.rglob(".*"))
+    alone = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", tidy=False)
+    left.write_bytes(b"half")
+    alone.acquire().release()
+    assert left.exists()  # only where asked (io.check_unlocked does not tidy)
 
 
 @pytest.mark.slow

@@ -145,6 +145,8 @@ def test_damaged_batches_are_simulated_again(dist, tmp_path):
     levels[0].write_bytes(levels[-1].read_bytes())  # a level's batch over another's,
     (levels[0].parent / "_records" / f"{levels[0].stem}.json").write_text(  # record too
         (levels[-1].parent / "_records" / f"{levels[-1].stem}.json").read_text())
+    left = samples / "_records" / f".{parts[1].stem}.json.k1ll3d_x.tmp"  # a killed write's
+    left.write_text("{")
     said = []
     before = event.simulations
     b = rare.rare(dist, hurt, progress=said.append, **kw)
@@ -153,6 +155,8 @@ def test_damaged_batches_are_simulated_again(dist, tmp_path):
     assert f"batch samples/FSM/{parts[1].name}: it has no record" in lines, lines
     assert f"batch samples/FSM/{parts[2].name}: damaged" in lines, lines
     assert f"batch levels/FSM/{levels[0].name}: foreign" in lines, lines
+    assert "removed 1 temporary file an interrupted run left: samples/FSM/_records/" \
+        in lines and not left.exists(), lines
     assert event.simulations - before == 4 * 500
     pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
     for p in sorted(clean.rglob("*.parquet")) + sorted(clean.rglob("_records/*.json")):
