@@ -191,3 +191,77 @@ def test_small_batches_one_track_and_derivatives_keep_the_xla_filter(switch, mon
             assert calls  # and 256 tracks forward: the kernel
     for a, b in zip(runs[True], runs[False], strict=True):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+@pytest.mark.slow  # numba's first compile (the handler)
+def test_the_handler_answers_xlas_metadata_query_and_reads_the_call_frame():
+    """The typed FFI handler, called by hand through the C structs of c_api.h: a metadata
+    query gets FFI API 0.3 and no traits (and nothing runs); a call frame with the
+    kernel's buffers fills the results as :func:`kernel.run` does under jit."""
+    pytest.importorskip("numba")
+    import ctypes
+
+    from jaxcutin.lateral_evidence import _numba_filter as nf
+
+    c = ctypes
+    handler = c.CFUNCTYPE(c.c_void_p, c.c_void_p)(nf.ffi_handler.address)
+
+    class Version(c.Structure):
+        _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("major", c.c_int),
+                    ("minor", c.c_int)]
+
+    class Metadata(c.Structure):
+        _fields_ = [("struct_size", c.c_size_t), ("api_version", Version),
+                    ("traits", c.c_uint32), ("state_type_id", c.c_int64)]
+
+    class Extension(c.Structure):
+        _fields_ = [("struct_size", c.c_size_t), ("type", c.c_int), ("next", c.c_void_p),
+                    ("metadata", c.POINTER(Metadata))]
+
+    class Array(c.Structure):  # XLA_FFI_Args and XLA_FFI_Rets
+        _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("size", c.c_int64),
+                    ("types", c.c_void_p), ("items", c.POINTER(c.c_void_p))]
+
+    class Frame(c.Structure):
+        _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("api", c.c_void_p),
+                    ("ctx", c.c_void_p), ("stage", c.c_int), ("args", Array),
+                    ("rets", Array), ("attrs", c.c_byte * 40), ("future", c.c_void_p)]
+
+    class Buffer(c.Structure):
+        _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("dtype", c.c_int),
+                    ("data", c.c_void_p), ("rank", c.c_int64), ("dims", c.c_void_p)]
+
+    assert Frame.args.offset == 40 and Frame.rets.offset == 80  # words 5 and 10
+    meta = Metadata(traits=7)
+    ext = Extension(struct_size=c.sizeof(Extension), type=1, metadata=c.pointer(meta))
+    frame = Frame(ext=c.cast(c.pointer(ext), c.c_void_p))
+    assert handler(c.addressof(frame)) is None  # no error
+    assert (meta.api_version.major, meta.api_version.minor, meta.traits) == (0, 3, 0)
+    assert meta.api_version.struct_size == c.sizeof(Version)
+
+    pr = dbn.DBNParams()
+    cn, sn = dbn.network(pr)
+    t = batched.fast_tables(jax.tree.map(np.asarray, cn), sn, dbn.GRID)
+    n, slices = 128, 40
+    e_d, e_v = (np.asarray(a, np.int32) for a in next(iter(_evidence(n, slices))))
+    p2, p1 = (np.ascontiguousarray(np.broadcast_to(f, (n, f.shape[-1])), np.float64)
+              for f in le.sigmoid_factors(pr, dbn.GRID))
+    dims = np.array([n, slices, t.n_dy0, t.n_v, t.ld3.shape[0], t.lv3.shape[0], t.v_zero],
+                    np.int64)
+    ins = [dims, e_d, e_v, p2, p1] + [np.ascontiguousarray(a, np.float64) for a in (
+        t.ld0, t.ld3, t.lv3, t.walk, kernel.move_weights(t))]
+    outs = [np.full((n, slices), np.nan), np.zeros((n, slices), np.bool_)]
+
+    def array(arrays):
+        bufs = [Buffer(struct_size=c.sizeof(Buffer), data=a.ctypes.data, rank=a.ndim)
+                for a in arrays]
+        items = (c.c_void_p * len(bufs))(*[c.addressof(b) for b in bufs])
+        return Array(size=len(bufs), items=items), bufs, items
+
+    alive = array(ins), array(outs)  # the structs stay referenced while the handler runs
+    frame = Frame(args=alive[0][0], rets=alive[1][0])
+    assert handler(c.addressof(frame)) is None
+    want = jax.jit(lambda *a: kernel.run(t, *a))(e_d, e_v, p2, p1)
+    np.testing.assert_array_equal(outs[0], np.asarray(want[0]))
+    np.testing.assert_array_equal(outs[1], np.asarray(want[1]))
+    assert np.isfinite(outs[0]).all()

@@ -144,19 +144,59 @@ def run(e_d, e_v, p2, p1, ld0, ld3, lv3, walk, wtab, v_zero, p_le, restarted):
             e_o, v_o = en, vn
 
 
-ptr = types.CPointer(types.voidptr)
+@numba.extending.intrinsic
+def _address(typingctx, addr):
+    """An address (an int64 read from one of XLA's structs) as a pointer."""
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
+    return types.voidptr(types.int64), codegen
 
 
-@numba.cfunc(types.void(ptr, ptr), cache=True, error_model="numpy")
-def custom_call(out, ins):
-    """XLA's original CPU custom call: ``out``, ``ins``: the buffers' addresses, in the
-    order of :func:`jaxcutin.lateral_evidence.kernel.run`'s operands."""
-    dims = numba.carray(ins[0], (7,), i64)  # n, slices, n_dy0, n_v, n_dm, n_vm, v_zero
+@njit(inline="always")
+def _words(addr, n):
+    return numba.carray(_address(addr), (n,), i64)
+
+
+# XLA's typed FFI (xla/ffi/api/c_api.h of jaxlib 0.10.2, FFI API 0.3; 64-bit), read as
+# int64 words: XLA_FFI_CallFrame's extension_start is word 1, its args' size and array
+# words 7 and 9, its rets' words 12 and 14; an XLA_FFI_Buffer's data is its word 3
+FFI_API = (0, 3)
+EXTENSION_METADATA = 1
+
+
+@njit(inline="always")
+def _buffer(array_words, k):
+    """The data address of buffer ``k`` of an args or rets array."""
+    return _words(array_words[k], 4)[3]
+
+
+@numba.cfunc(types.voidptr(types.CPointer(types.int64)), cache=True, error_model="numpy")
+def ffi_handler(frame):
+    """The typed FFI handler: a metadata query (the extension XLA may pass first) gets the
+    API version and no traits; a call runs :func:`run` on the buffers, in the order of
+    :func:`jaxcutin.lateral_evidence.kernel.run`'s operands. Returns no error (null)."""
+    if frame[1] != 0:
+        ext = _words(frame[1], 4)  # struct_size, type (int32 and padding), next, metadata
+        if ext[1] & 0xFFFFFFFF == EXTENSION_METADATA:
+            meta = _words(ext[3], 5)  # struct_size, api_version (3 words), traits
+            meta[1] = 24  # XLA_FFI_Api_Version: struct_size, extension_start, major, minor
+            meta[2] = 0
+            meta[3] = FFI_API[0] | (FFI_API[1] << 32)
+            meta[4] = 0  # traits
+            return _address(0)
+    ins, outs = _words(frame[9], 10), _words(frame[14], 2)
+    dims = numba.carray(_address(_buffer(ins, 0)), (7,), i64)
     n, slices, n_d, n_v, n_dm, n_vm = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]
-    run(numba.carray(ins[1], (n, slices), np.int32),
-        numba.carray(ins[2], (n, slices), np.int32),
-        numba.carray(ins[3], (n, n_d), f64), numba.carray(ins[4], (n, n_v), f64),
-        numba.carray(ins[5], (ROWS,), f64), numba.carray(ins[6], (n_dm, 3), f64),
-        numba.carray(ins[7], (n_vm, 3), f64), numba.carray(ins[8], (n_v * n_v,), f64),
-        numba.carray(ins[9], (n_d, n_v), f64), dims[6],
-        numba.carray(out[0], (n, slices), f64), numba.carray(out[1], (n, slices), np.bool_))
+
+    run(numba.carray(_address(_buffer(ins, 1)), (n, slices), np.int32),
+        numba.carray(_address(_buffer(ins, 2)), (n, slices), np.int32),
+        numba.carray(_address(_buffer(ins, 3)), (n, n_d), f64),
+        numba.carray(_address(_buffer(ins, 4)), (n, n_v), f64),
+        numba.carray(_address(_buffer(ins, 5)), (ROWS,), f64),
+        numba.carray(_address(_buffer(ins, 6)), (n_dm, 3), f64),
+        numba.carray(_address(_buffer(ins, 7)), (n_vm, 3), f64),
+        numba.carray(_address(_buffer(ins, 8)), (n_v * n_v,), f64),
+        numba.carray(_address(_buffer(ins, 9)), (n_d, n_v), f64), dims[6],
+        numba.carray(_address(_buffer(outs, 0)), (n, slices), f64),
+        numba.carray(_address(_buffer(outs, 1)), (n, slices), np.bool_))
+    return _address(0)

@@ -22,11 +22,13 @@ on how XLA's CPU backend orders a window's sum in this jaxlib under jaxcutin's
 architecture should pass that test before the kernel is relied on. Whether the kernel is
 used is decided once a process, at its first DBN program.
 
-Why opt-in (docs/development.md, 2026-12-24, late): numba's first compile takes about 20 s
-in a fresh environment; the custom call uses XLA's original (untyped) custom-call API, which
-this jaxlib (0.10.2) still runs but logs as deprecated (one ``custom_call_thunk.cc`` error
-line per compile); and programs holding it are compiled, not exported
-(:mod:`jaxcutin.engine`).
+The custom call is XLA's typed FFI: a numba ``cfunc`` reads XLA's ``XLA_FFI_CallFrame``
+(``_numba_filter.ffi_handler``: the struct layout of this jaxlib's ``xla/ffi/api/c_api.h``,
+FFI API 0.3, and the metadata query XLA may make first), so no C toolchain is needed.
+
+Why opt-in (docs/development.md, 2026-12-24, late): numba's first compile takes about 12 to
+20 s in a fresh environment; programs holding the call are compiled, not exported
+(:mod:`jaxcutin.engine`); and the bits rest on XLA's summation order on this CPU (above).
 """
 
 from __future__ import annotations
@@ -92,15 +94,12 @@ _IMPORT_ERROR = [""]
 def _compiled():
     """The custom call, registered with XLA (None where numba does not import)."""
     try:
-        from ._numba_filter import custom_call as fn
+        from ._numba_filter import ffi_handler as fn
     except ImportError as e:
         _IMPORT_ERROR[0] = f"{type(e).__name__}: {e}"
         return None
-    capsule_new = ctypes.pythonapi.PyCapsule_New
-    capsule_new.restype = ctypes.py_object
-    capsule_new.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
-    capsule = capsule_new(fn.address, b"xla._CUSTOM_CALL_TARGET", None)
-    jax.ffi.register_ffi_target(TARGET, capsule, platform="cpu", api_version=0)
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(ctypes.c_void_p(fn.address)),
+                                platform="cpu", api_version=1)
     return fn
 
 
@@ -128,7 +127,7 @@ def run(t: FastTables, e_d, e_v, p2, p1):
     dims = np.array([n, slices, t.n_dy0, t.n_v, n_dm, n_vm, t.v_zero], np.int64)
     out = (jax.ShapeDtypeStruct((n, slices), jnp.float64),
            jax.ShapeDtypeStruct((n, slices), jnp.bool_))
-    call = jax.ffi.ffi_call(TARGET, out, custom_call_api_version=1, vmap_method="sequential")
+    call = jax.ffi.ffi_call(TARGET, out, vmap_method="sequential")
     tables = (t.ld0, t.ld3, t.lv3, t.walk, move_weights(t))
     return call(jnp.asarray(dims), e_d.astype(jnp.int32),
                 e_v.astype(jnp.int32), p2.astype(jnp.float64), p1.astype(jnp.float64),
