@@ -239,21 +239,37 @@ def bench_command(args: list[str], repeats: int, trees=(None,), warm_only: bool 
     res = {t: {"cold": [], "warm": [], "rss": 0.0} for t in trees}
     for _ in range(repeats):
         for tree in trees:
-            with tempfile.TemporaryDirectory() as tmp:
-                env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
-                env.pop("JAXCUTIN_NO_CACHE", None)
-                for tag in (("warm",) if warm_only else ("cold", "warm")):
-                    t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env,
-                                         tree, prefix)
-                    res[tree][tag].append(t)
-                    print(f"  {args[0]} {tree or 'this checkout'} {tag}: {t:.1f} s", flush=True)
-                    res[tree]["rss"] = max(res[tree]["rss"], mb)
-    out = {}
-    for tree, r in res.items():
-        out[tree] = {"cold_s": float(np.median(r["cold"])) if r["cold"] else float("nan"),
-                     "warm_s": float(np.median(r["warm"])), "warm_s_min": min(r["warm"]),
-                     "peak_mb": r["rss"]}
+            _one_round(args, tree, warm_only, prefix, res[tree], tree or "this checkout")
+    out = {tree: _medians(r) for tree, r in res.items()}
     return out if len(trees) > 1 else out[trees[0]]
+
+
+def bench_alternating(variants: dict[str, list[str]], repeats: int) -> dict:
+    """:func:`bench_command` for several command lines of this checkout, taking turns
+    (each round: every variant cold, then warm, from its own empty cache)."""
+    res = {k: {"cold": [], "warm": [], "rss": 0.0} for k in variants}
+    for _ in range(repeats):
+        for k, args in variants.items():
+            _one_round(args, None, False, None, res[k], k)
+    return {k: _medians(r) for k, r in res.items()}
+
+
+def _one_round(args, tree, warm_only, prefix, r: dict, label: str) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "JAXCUTIN_CACHE_DIR": f"{tmp}/cache"}
+        env.pop("JAXCUTIN_NO_CACHE", None)
+        for tag in (("warm",) if warm_only else ("cold", "warm")):
+            t, mb = _run_command([x.format(out=f"{tmp}/{tag}") for x in args], env, tree,
+                                 prefix)
+            r[tag].append(t)
+            print(f"  {args[0]} ({label}) {tag}: {t:.1f} s", flush=True)
+            r["rss"] = max(r["rss"], mb)
+
+
+def _medians(r: dict) -> dict:
+    return {"cold_s": float(np.median(r["cold"])) if r["cold"] else float("nan"),
+            "warm_s": float(np.median(r["warm"])), "warm_s_min": min(r["warm"]),
+            "peak_mb": r["rss"]}
 
 
 def agreement(models) -> pd.DataFrame:
@@ -375,8 +391,13 @@ def whole_commands(a) -> dict:
     trees = (a.baseline, None) if a.baseline else (None,)
     cmds = {}
     sweep = ["sweep", "--range", "all", "--models", "all", "--out", "{out}"]
-    cmds["jaxcutin sweep --range all --models all --out DIR"] = bench_command(
-        sweep, a.cli_repeats, trees)
+    name = "jaxcutin sweep --range all --models all --out DIR"
+    if a.baseline:
+        cmds[name] = bench_command(sweep, a.cli_repeats, trees)
+    else:  # the opt-out beside it, taking turns (a baseline may predate the flag)
+        pair = bench_alternating({name: sweep, f"{name} --no-measures": [
+            *sweep, "--no-measures"]}, a.cli_repeats)
+        cmds.update(pair)
     if not a.no_reproduce:
         cmds["jaxcutin reproduce --out DIR"] = bench_command(["reproduce", "--out", "{out}"],
                                                              a.cli_repeats, trees)

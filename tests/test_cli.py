@@ -67,6 +67,8 @@ def test_sweep_grid_writes_reference_layout(tmp_path):
         (["sweep", "--range", "medium"], "--range must be one of low, high, all; got 'medium'"),
         (["sweep", "--dtype", "float16"], "--dtype must be one of float64, float32"),
         (["sweep", "--protocol", "half"], "--protocol must be one of jrc, full"),
+        (["sweep", "--scenario", "cut_out", "--no-measures"],
+         "--no-measures: scenario cut_out folds no crash severity"),
         (["sweep", "--models", "Foo"], "--models: unknown model 'Foo'"),
         (["one-case", "--model", "Foo", "--ego-speed", "50"], "--model: unknown model 'Foo'"),
         (["tune", "--objective", "x", "--out", "p.json"], "--objective must be one of labels"),
@@ -157,6 +159,24 @@ def test_plot_option_and_map_data(tmp_path, grid_results):
     assert cli.main(["sweep", "--scenario", "car_following", "--models", "RSS", "--out",
                      str(out), "--plot"]) == 0
     assert (out / "car_following_crash_map.png").stat().st_size > 10_000
+
+
+def test_sweep_without_the_measures_keeps_every_other_column(tmp_path, cases_file, capsys):
+    """``--no-measures``: the crash-only scenario; the measures' columns are left out, every
+    other column is the full sweep's bit for bit; a scenario without measures refuses it
+    (the flag named, before anything compiles: test_bad_arguments_fail_before_compiling)."""
+    import jaxcutin
+
+    for name, extra in (("full", []), ("lean", ["--no-measures"])):
+        assert cli.main(["sweep", "--cases", str(cases_file), "--models", "CC_human_driver",
+                         "--out", str(tmp_path / name), *extra]) == 0
+    assert "without the measures" in capsys.readouterr().err
+    full, lean = (pd.read_csv(tmp_path / d / "cases_results.csv") for d in ("full", "lean"))
+    measures = set(jaxcutin.scenarios.get("cut_in").measure_columns)
+    assert set(full.columns) - set(lean.columns) == measures
+    assert list(lean.columns) == [c for c in full.columns if c not in measures]
+    pd.testing.assert_frame_equal(full[list(lean.columns)], lean)
+    assert full["crash"].any() and full["impact_speed_kmh"].notna().any()
 
 
 def test_params_flag_sets_any_model(tmp_path, cases_file, capsys):

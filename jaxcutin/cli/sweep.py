@@ -50,6 +50,10 @@ def add_parser(sub, common) -> None:
                         "ends before its horizon; files go to OUT/full/)")
     s.add_argument("--plot", action="store_true",
                    help="also draw OUT/{scenario}_crash_map.png (grids only)")
+    s.add_argument("--no-measures", dest="measures", action="store_false",
+                   help="cut_in: leave out the crash severity and criticality measures "
+                        "(impact speed and type, THW, headway, ALongReq, TET, TIT: not in "
+                        "the results) for a faster sweep; every other column is the same")
     _perception_flags(s)
 
 
@@ -88,15 +92,17 @@ def run(a: argparse.Namespace) -> int:
                  else scn.validate(_read_cases(a.cases)) if a.cases else None)
         params = _model_params(a, names)
         perception, draws, seed = _perception(a)
+        api.check_measures(scn, a.measures)
         out = io.check_out_dir(a.out)
     except (ValueError, TypeError) as e:
-        raise UsageError(_flagged(str(e), cases=a.cases)) from None
+        raise UsageError(_flagged(str(e), cases=a.cases,
+                                  flags={"measures": "--no-measures"})) from None
 
     what = (f"{len(cases):,} cases from {a.cases}" if cases is not None
             else "+".join(ranges) if len(scn.grids) > 1 else "the reference grid")
-    seen = ""
+    seen = "" if a.measures else ", without the measures"
     if perception is not None:
-        seen = f", perception {perception.label()}, {draws} draw(s) of seed {seed}"
+        seen += f", perception {perception.label()}, {draws} draw(s) of seed {seed}"
     _err(f"jaxcutin sweep: {a.scenario}, {what}, models {', '.join(names)}, {a.dtype}{seen}, "
          f"{_devices()}")
     if perception is not None:
@@ -110,7 +116,7 @@ def run(a: argparse.Namespace) -> int:
     results = api.sweep(
         scenario=a.scenario, speed_range=a.speed_range, models=names, cases=cases,
         dtype=a.dtype, progress=_err, protocol=a.protocol, params=params,
-        perception=perception, draws=draws, seed=seed,
+        perception=perception, draws=draws, seed=seed, measures=a.measures,
     )
     timing = results.attrs["timing"]
     if cases is not None:
