@@ -9,9 +9,13 @@ import re
 import tempfile
 from pathlib import Path
 
-# the names replace_atomic's temporary files get: ".{target}.{8 random characters}.tmp"
-# (tempfile.mkstemp's alphabet); a process killed while writing one leaves it behind
-TEMPORARY = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
+# the names replace_atomic's temporary files get: ".{target}.jx-{8 random characters}.tmp"
+# (tempfile.mkstemp's alphabet; "jx-" marks them as ours); a process killed while writing
+# one leaves it behind
+MARK = "jx-"
+TEMPORARY = re.compile(r"\..+\." + MARK + r"[a-z0-9_]{8}\.tmp")
+# a folder holding one of these is another run's (a run nested in a run's folder)
+RUN_MARKERS = ("manifest.json", ".jaxcutin.lock")
 
 
 def umask() -> int:
@@ -28,7 +32,7 @@ def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{MARK}", suffix=".tmp")
     try:
         os.fchmod(fd, 0o666 & ~umask())
         with os.fdopen(fd, mode, **({"newline": ""} if "b" not in mode else {})) as f:
@@ -42,13 +46,23 @@ def replace_atomic(path: str | os.PathLike, write, mode: str = "wb") -> Path:
 
 
 def remove_temporaries(folder: str | os.PathLike) -> list[Path]:
-    """Remove the temporary files :func:`replace_atomic` left under ``folder`` (a process
-    killed while writing); only files named as it names them. Call it only while no other
-    process writes into ``folder``. Returns the files removed."""
+    """Remove the temporary files :func:`replace_atomic` left in ``folder`` and its
+    subfolders (a process killed while writing): only files named as it names them, no
+    links, and no subfolder that is another run's (it holds a ``manifest.json`` or a lock
+    file). Call it only while no other process writes into ``folder``. Returns the files
+    removed, in order."""
     gone = []
-    for p in sorted(Path(folder).rglob(".*.tmp")):
-        if TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink():
-            with contextlib.suppress(FileNotFoundError):
-                p.unlink()
-                gone.append(p)
+    for top, dirs, files in os.walk(folder):  # links to folders are not followed
+        if top != os.fspath(folder):
+            here = set(files)
+            if any(m in here for m in RUN_MARKERS):
+                dirs[:] = []
+                continue
+        dirs.sort()
+        for name in sorted(files):
+            p = Path(top) / name
+            if TEMPORARY.fullmatch(name) and not p.is_symlink() and p.is_file():
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+                    gone.append(p)
     return gone

@@ -319,7 +319,7 @@ class RunLock:
             except BlockingIOError:
                 holder = os.read(fd, 64).decode(errors="replace").strip()
                 os.close(fd)
-                self.release()
+                self.release(tidy=False)  # another run holds the folder: touch nothing
                 by = f" (process {holder})" if holder else ""
                 raise OutInUse(f"--out {str(self.out)!r} is in use by another {self.what} "
                                f"run{by}: one run at a time per folder; wait for it to end or "
@@ -347,19 +347,37 @@ class RunLock:
             self._take(self.out / f"{self.NAME}.{self.rank}", exclusive=True)
         else:
             self._take(self.out / self.NAME, exclusive=True)
-            if self.tidy:
-                self.removed = remove_temporaries(self.out)
+            if self.tidy and self._held:  # held (a file system without locks: not)
+                self.removed = self._tidy()
         return self
 
-    def release(self) -> None:
+    def _tidy(self) -> list[Path]:
+        """With ``.jaxcutin.lock`` held exclusively (no process of any run is in the
+        folder): the temporary files, and the per-process lock files a killed
+        ``jax.distributed`` run left."""
+        import fcntl
+
+        for p in sorted(self.out.glob(f"{self.NAME}.*")):
+            if not p.name[len(self.NAME) + 1:].isdigit() or p.is_symlink():
+                continue
+            with contextlib.suppress(OSError):
+                fd = os.open(p, os.O_RDWR)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    os.unlink(p)
+                finally:
+                    os.close(fd)
+        return remove_temporaries(self.out)
+
+    def release(self, tidy: bool = True) -> None:
         import fcntl
 
         while self._held:
             fd, path = self._held.pop()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # alone now: remove the file
-                if self.tidy and self.count > 1 and path.name == self.NAME:
-                    remove_temporaries(self.out)
+                if tidy and self.tidy and self.count > 1 and path.name == self.NAME:
+                    self.removed = self._tidy()
                 with contextlib.suppress(OSError):
                     os.unlink(path)
             except BlockingIOError:

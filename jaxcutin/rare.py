@@ -817,6 +817,7 @@ def rare(distribution, out=None, models=None, method: str = "ce",
     with io.RunLock(folder, "rare-event", tidy=True) as lock:
         if lock.removed:
             say(lock.removed_line())
+        _write_manifest(folder, run)
         digest = io.settings_digest(json.loads(json.dumps(run.settings())))
         return _rare(run, folder, Store(folder, digest, say), say, simulator)
 
@@ -911,13 +912,16 @@ def _last_stage(folder: Path, run: Run, model: str) -> pd.DataFrame | None:
 
 
 def check_out(out, run: Run) -> Path:
-    """``out`` for ``run``: new, empty, or holding a run with the very same settings."""
-    settings = json.loads(json.dumps(run.settings()))
-    out = io.check_run_out(out, settings, "rare-event")
-    doc = {"settings": settings, "score": "min over driven steps of max(lon gap, lat gap), m"}
+    """``out`` for ``run``: new, empty, or holding a run with the very same settings
+    (nothing is written: the manifest comes with the run, under its lock)."""
+    return io.check_run_out(out, json.loads(json.dumps(run.settings())), "rare-event")
+
+
+def _write_manifest(folder: Path, run: Run) -> None:
+    doc = {"settings": json.loads(json.dumps(run.settings())),
+           "score": "min over driven steps of max(lon gap, lat gap), m"}
     text = json.dumps(doc, indent=1, sort_keys=True) + "\n"
-    io.replace_atomic(out / "manifest.json", lambda f: f.write(text), mode="w")
-    return out
+    io.replace_atomic(folder / "manifest.json", lambda f: f.write(text), mode="w")
 
 
 __all__ = ["METHODS", "Proposal", "Run", "Simulator", "Space", "fit_mixture", "rare"]

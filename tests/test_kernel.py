@@ -225,7 +225,7 @@ def test_the_handler_answers_xlas_metadata_query_and_reads_the_call_frame():
     class Frame(c.Structure):
         _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("api", c.c_void_p),
                     ("ctx", c.c_void_p), ("stage", c.c_int), ("args", Array),
-                    ("rets", Array), ("attrs", c.c_byte * 40), ("future", c.c_void_p)]
+                    ("rets", Array), ("attrs", c.c_byte * 48), ("future", c.c_void_p)]
 
     class Buffer(c.Structure):
         _fields_ = [("struct_size", c.c_size_t), ("ext", c.c_void_p), ("dtype", c.c_int),
@@ -265,3 +265,21 @@ def test_the_handler_answers_xlas_metadata_query_and_reads_the_call_frame():
     np.testing.assert_array_equal(outs[0], np.asarray(want[0]))
     np.testing.assert_array_equal(outs[1], np.asarray(want[1]))
     assert np.isfinite(outs[0]).all()
+
+
+def test_another_ffi_api_is_refused_with_a_clear_error(monkeypatch):
+    """The handler reads the call frame as FFI API 0.3 lays it out: this jaxlib's headers
+    say 0.3; any other version makes ``JAXCUTIN_KERNEL=1`` an error naming both (numba is
+    not imported)."""
+    assert kernel.ffi_api_version() == kernel.FFI_API == (0, 3)
+    monkeypatch.setenv("JAXCUTIN_KERNEL", "1")
+    monkeypatch.setattr(kernel, "ffi_api_version", lambda: (0, 4))
+    kernel._compiled.cache_clear()
+    kernel.reset()
+    try:
+        with pytest.raises(RuntimeError, match=r"XLA FFI API is \(0, 4\); the kernel reads"):
+            kernel.enabled()
+    finally:
+        kernel._compiled.cache_clear()
+        kernel.reset()
+        kernel._IMPORT_ERROR[0] = ""

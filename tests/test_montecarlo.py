@@ -63,21 +63,28 @@ def test_resume_skips_written_chunks_and_equals_a_clean_run(tmp_path, capsys):
     _run(resumed)
     (resumed / "chunks" / "part-00001.parquet").unlink()  # as if killed during chunk 1
     (resumed / "estimate.csv").unlink()
-    # the temporary files a kill during a write leaves: the chunk's, its record's, the
-    # manifest's; a user's own hidden file of another name stays
-    left = [resumed / "chunks" / ".part-00001.parquet.a1b2c3d4.tmp",
-            resumed / "chunks" / "_records" / ".part-00001.json.zz_9y8x7.tmp",
-            resumed / ".manifest.json.q0w9e8r7.tmp"]
-    for p in left:
+    # what a kill can leave: the temporary files of a chunk, its record and the manifest,
+    # and a killed jax.distributed run's per-process lock file; a user's hidden files and
+    # another run's folder inside this one stay
+    left = [resumed / "chunks" / ".part-00001.parquet.jx-a1b2c3d4.tmp",
+            resumed / "chunks" / "_records" / ".part-00001.json.jx-zz_9y8x7.tmp",
+            resumed / ".manifest.json.jx-q0w9e8r7.tmp", resumed / ".jaxcutin.lock.1"]
+    mine = [resumed / ".notes.personal.tmp", resumed / ".report.20261224.tmp",
+            resumed / "other" / "manifest.json", resumed / "other" / ".x.csv.jx-abcdefgh.tmp"]
+    for p in left + mine:
+        p.parent.mkdir(exist_ok=True)
         p.write_bytes(b"half")
-    (resumed / ".notes.tmp").write_text("mine")
     said = []
     mc.montecarlo(1500, resumed, progress=said.append, bar=False, models=["RSS"], chunk=500)
     assert said[0] == ("removed 3 temporary files an interrupted run left: "
-                       ".manifest.json.q0w9e8r7.tmp, chunks/.part-00001.parquet.a1b2c3d4.tmp, "
-                       "chunks/_records/.part-00001.json.zz_9y8x7.tmp"), said
+                       ".manifest.json.jx-q0w9e8r7.tmp, "
+                       "chunks/.part-00001.parquet.jx-a1b2c3d4.tmp, "
+                       "chunks/_records/.part-00001.json.jx-zz_9y8x7.tmp"), said
     assert said[1].startswith("resuming: 2 of 3 chunks already written")
-    (resumed / ".notes.tmp").unlink()
+    assert not any(p.exists() for p in left) and all(p.exists() for p in mine)
+    for p in mine:
+        p.unlink()
+    (resumed / "other").rmdir()
     assert _files(resumed) == _files(clean)
     manifest = json.loads((resumed / "manifest.json").read_text())
     assert manifest["chunks_done"] == [0, 1, 2] and manifest["settings"]["seed"] == 0
@@ -151,7 +158,7 @@ def test_a_second_run_into_a_locked_out_is_refused(tmp_path, capsys, monkeypatch
 def test_a_jax_distributed_runs_last_process_removes_the_temporaries(tmp_path):
     """With several processes, a temporary file may be another process's write under way:
     none is removed on acquiring, and the last process to release removes them."""
-    left = tmp_path / "chunks" / ".part-00003.parquet.abcdefgh.tmp"
+    left = tmp_path / "chunks" / ".part-00003.parquet.jx-abcdefgh.tmp"
     left.parent.mkdir()
     left.write_bytes(b"half")
     first = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", 0, 2, tidy=True).acquire()
@@ -165,6 +172,28 @@ def test_a_jax_distributed_runs_last_process_removes_the_temporaries(tmp_path):
     left.write_bytes(b"half")
     alone.acquire().release()
     assert left.exists()  # only where asked (io.check_unlocked does not tidy)
+
+
+def test_no_temporary_is_removed_without_the_lock(tmp_path, monkeypatch):
+    """On a file system without locks (flock: ENOLCK) the run goes on unguarded, and then
+    another run's temporary files may be live: none is removed; nor by a run refused
+    because another holds the folder."""
+    import errno
+    import fcntl
+
+    left = tmp_path / ".manifest.json.jx-abcdefgh.tmp"
+    left.write_bytes(b"half")
+    with jaxcutin.io.RunLock(tmp_path, "Monte Carlo"), pytest.raises(jaxcutin.io.OutInUse):
+        jaxcutin.io.RunLock(tmp_path, "Monte Carlo", 0, 2, tidy=True).acquire()
+    assert left.exists()
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    lock = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", tidy=True).acquire()
+    assert lock.removed == [] and left.exists()
+    lock.release()
 
 
 @pytest.mark.slow

@@ -145,7 +145,7 @@ def test_damaged_batches_are_simulated_again(dist, tmp_path):
     levels[0].write_bytes(levels[-1].read_bytes())  # a level's batch over another's,
     (levels[0].parent / "_records" / f"{levels[0].stem}.json").write_text(  # record too
         (levels[-1].parent / "_records" / f"{levels[-1].stem}.json").read_text())
-    left = samples / "_records" / f".{parts[1].stem}.json.k1ll3d_x.tmp"  # a killed write's
+    left = samples / "_records" / f".{parts[1].stem}.json.jx-k1ll3d_x.tmp"  # a killed write's
     left.write_text("{")
     said = []
     before = event.simulations
@@ -165,6 +165,8 @@ def test_damaged_batches_are_simulated_again(dist, tmp_path):
         rare.rare(dist, hurt, **kw)
     run = rare.Run(dist, models=["FSM"], dtype=np.float32)
     assert json.loads(json.dumps(run.settings()))["dtype"] == "float32"
+    fresh = rare.check_out(tmp_path / "fresh", run)  # the CLI's check: nothing written
+    assert fresh.is_dir() and not list(fresh.iterdir())
 
 
 def test_mixture_fit_recovers_two_modes():

@@ -9,6 +9,7 @@ import numpy as np
 from numba import types
 
 from .batched import COLS, ROWS
+from .kernel import FFI_API  # checked against this jaxlib's headers before this import
 
 LANES = 8  # XLA's strided accumulators of a float64 window sum
 
@@ -160,7 +161,6 @@ def _words(addr, n):
 # XLA's typed FFI (xla/ffi/api/c_api.h of jaxlib 0.10.2, FFI API 0.3; 64-bit), read as
 # int64 words: XLA_FFI_CallFrame's extension_start is word 1, its args' size and array
 # words 7 and 9, its rets' words 12 and 14; an XLA_FFI_Buffer's data is its word 3
-FFI_API = (0, 3)
 EXTENSION_METADATA = 1
 
 
@@ -178,11 +178,11 @@ def ffi_handler(frame):
     if frame[1] != 0:
         ext = _words(frame[1], 4)  # struct_size, type (int32 and padding), next, metadata
         if ext[1] & 0xFFFFFFFF == EXTENSION_METADATA:
-            meta = _words(ext[3], 5)  # struct_size, api_version (3 words), traits
+            meta = _words(ext[3], 4)  # struct_size, api_version (3 words), traits
             meta[1] = 24  # XLA_FFI_Api_Version: struct_size, extension_start, major, minor
             meta[2] = 0
             meta[3] = FFI_API[0] | (FFI_API[1] << 32)
-            meta[4] = 0  # traits
+            numba.carray(_address(ext[3] + 32), (1,), np.uint32)[0] = 0  # traits: none
             return _address(0)
     ins, outs = _words(frame[9], 10), _words(frame[14], 2)
     dims = numba.carray(_address(_buffer(ins, 0)), (7,), i64)

@@ -77,7 +77,7 @@ def enabled() -> bool:
     if not requested() or jax.default_backend() != "cpu":
         return False
     if _compiled() is None:
-        raise RuntimeError(f"{_NO_NUMBA} ({_IMPORT_ERROR[0]})")
+        raise RuntimeError(_IMPORT_ERROR[0] or _NO_NUMBA)
     return True
 
 
@@ -87,16 +87,40 @@ def reset() -> None:
     enabled.cache_clear()
 
 
-_IMPORT_ERROR = [""]
+_IMPORT_ERROR = [""]  # why the kernel cannot run (the whole message), once known
+
+
+FFI_API = (0, 3)  # the XLA FFI API whose call frame _numba_filter reads (jaxlib 0.10.2)
+
+
+def ffi_api_version() -> tuple[int, int] | None:
+    """The XLA FFI API version of this jaxlib's headers (``XLA_FFI_API_MAJOR``, ``_MINOR``
+    in ``jax.ffi.include_dir()``), None where they cannot be read."""
+    import re
+    from pathlib import Path
+
+    try:
+        text = (Path(jax.ffi.include_dir()) / "xla" / "ffi" / "api" / "c_api.h").read_text()
+    except (OSError, AttributeError):
+        return None
+    found = [re.search(rf"#define XLA_FFI_API_{k}\s+(\d+)", text) for k in ("MAJOR", "MINOR")]
+    return None if None in found else (int(found[0].group(1)), int(found[1].group(1)))
 
 
 @functools.cache
 def _compiled():
-    """The custom call, registered with XLA (None where numba does not import)."""
+    """The custom call, registered with XLA (None where numba does not import, or this
+    jaxlib's FFI API is not the one the handler reads: it reads the call frame's words)."""
+    version = ffi_api_version()
+    if version != FFI_API:
+        _IMPORT_ERROR[0] = (f"JAXCUTIN_KERNEL=1: this jaxlib's XLA FFI API is {version}; "
+                            f"the kernel reads the call frame of FFI API {FFI_API} (jaxlib "
+                            "0.10.2): unset JAXCUTIN_KERNEL or set it to 0 for the XLA filter")
+        return None
     try:
         from ._numba_filter import ffi_handler as fn
     except ImportError as e:
-        _IMPORT_ERROR[0] = f"{type(e).__name__}: {e}"
+        _IMPORT_ERROR[0] = f"{_NO_NUMBA} ({type(e).__name__}: {e})"
         return None
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(ctypes.c_void_p(fn.address)),
                                 platform="cpu", api_version=1)
@@ -121,7 +145,7 @@ def run(t: FastTables, e_d, e_v, p2, p1):
     int32, ``p2`` ``(n, n_dy0)``, ``p1`` ``(n, n_v)`` float64; two ``(n, slices)``
     arrays. Inside jit it is one custom call."""
     if _compiled() is None:
-        raise RuntimeError(f"{_NO_NUMBA} ({_IMPORT_ERROR[0]})")
+        raise RuntimeError(_IMPORT_ERROR[0] or _NO_NUMBA)
     n_dm, n_vm = t.ld3.shape[0], t.lv3.shape[0]
     n, slices = e_d.shape
     dims = np.array([n, slices, t.n_dy0, t.n_v, n_dm, n_vm, t.v_zero], np.int64)
