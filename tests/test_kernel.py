@@ -237,6 +237,7 @@ def test_the_handler_answers_xlas_metadata_query_and_reads_the_call_frame():
     frame = Frame(ext=c.cast(c.pointer(ext), c.c_void_p))
     assert handler(c.addressof(frame)) is None  # no error
     assert (meta.api_version.major, meta.api_version.minor, meta.traits) == (0, 3, 0)
+    assert nf.FFI_API == kernel.FFI_API  # the version checked is the one answered
     assert meta.api_version.struct_size == c.sizeof(Version)
 
     pr = dbn.DBNParams()

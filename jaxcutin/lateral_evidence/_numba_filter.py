@@ -9,7 +9,6 @@ import numpy as np
 from numba import types
 
 from .batched import COLS, ROWS
-from .kernel import FFI_API  # checked against this jaxlib's headers before this import
 
 LANES = 8  # XLA's strided accumulators of a float64 window sum
 
@@ -161,6 +160,7 @@ def _words(addr, n):
 # XLA's typed FFI (xla/ffi/api/c_api.h of jaxlib 0.10.2, FFI API 0.3; 64-bit), read as
 # int64 words: XLA_FFI_CallFrame's extension_start is word 1, its args' size and array
 # words 7 and 9, its rets' words 12 and 14; an XLA_FFI_Buffer's data is its word 3
+FFI_API = (0, 3)  # kernel.FFI_API (checked against the jaxlib's headers before this import)
 EXTENSION_METADATA = 1
 
 
