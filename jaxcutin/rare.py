@@ -817,8 +817,9 @@ def rare(distribution, out=None, models=None, method: str = "ce",
     with io.RunLock(folder, "rare-event", tidy=True) as lock:
         if lock.removed:
             say(lock.removed_line())
-        _write_manifest(folder, run)
-        digest = io.settings_digest(json.loads(json.dumps(run.settings())))
+        settings = json.loads(json.dumps(run.settings()))
+        _write_manifest(folder, settings)
+        digest = io.settings_digest(settings)
         return _rare(run, folder, Store(folder, digest, say), say, simulator)
 
 
@@ -917,9 +918,8 @@ def check_out(out, run: Run) -> Path:
     return io.check_run_out(out, json.loads(json.dumps(run.settings())), "rare-event")
 
 
-def _write_manifest(folder: Path, run: Run) -> None:
-    doc = {"settings": json.loads(json.dumps(run.settings())),
-           "score": "min over driven steps of max(lon gap, lat gap), m"}
+def _write_manifest(folder: Path, settings: dict) -> None:
+    doc = {"settings": settings, "score": "min over driven steps of max(lon gap, lat gap), m"}
     text = json.dumps(doc, indent=1, sort_keys=True) + "\n"
     io.replace_atomic(folder / "manifest.json", lambda f: f.write(text), mode="w")
 
