@@ -6,7 +6,9 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import stat
 import tempfile
+import time
 from pathlib import Path
 
 # the names replace_atomic's temporary files get: ".{target}.jx-{8 random characters}.tmp"
@@ -65,4 +67,28 @@ def remove_temporaries(folder: str | os.PathLike) -> list[Path]:
                 with contextlib.suppress(FileNotFoundError):
                     p.unlink()
                     gone.append(p)
+    return gone
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, older_than_s: float) -> list[Path]:
+    """Remove the temporary files :func:`replace_atomic` left in ``folder`` itself (not its
+    subfolders) that were last written over ``older_than_s`` seconds ago: a killed
+    process's, in a folder other processes may be writing into now (the compilation
+    cache's ``programs/``; a write takes seconds, so an older one is nobody's). Only files
+    named as it names them, no links. Returns the files removed, in order."""
+    gone = []
+    now = time.time()
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return gone
+    for name in names:
+        if not TEMPORARY.fullmatch(name):
+            continue
+        p = Path(folder) / name
+        with contextlib.suppress(OSError):
+            st = p.lstat()
+            if stat.S_ISREG(st.st_mode) and now - st.st_mtime > older_than_s:
+                p.unlink()
+                gone.append(p)
     return gone

@@ -1107,9 +1107,23 @@ def _save_executable(path, compiled) -> None:
         _write_whole(path, data)
 
 
+STALE_TEMPORARY_S = 3600.0  # a temporary file in programs/ older than this is a killed writer's
+
+
+@functools.cache
+def _tidy_programs(folder) -> None:
+    """Once a process and folder, before its first write there: the temporary files that
+    writers killed while writing left in ``programs/`` (over an hour old; other processes
+    may be writing theirs now)."""
+    from ._atomic import remove_stale_temporaries
+
+    remove_stale_temporaries(folder, STALE_TEMPORARY_S)
+
+
 def _write_whole(path, data: bytes) -> None:
     from ._atomic import replace_atomic  # a temporary file, then renamed: whole
 
+    _tidy_programs(path.parent)
     replace_atomic(path, lambda f: f.write(data), mode="wb")
 
 

@@ -339,3 +339,34 @@ def test_a_kept_executable_is_named_by_how_it_is_built(tmp_path, monkeypatch):
     assert engine._executable_path(path, data) != a
     monkeypatch.setattr(engine.jax, "__version__", "0.0.0")
     assert engine._executable_path(path, data) not in (a, engine._executable_path(path, b"x"))
+
+
+def test_a_killed_writers_temporary_files_are_removed_at_the_first_write(tmp_path):
+    """A process killed while writing a program leaves ``replace_atomic``'s temporary file
+    in ``programs/``; the next process to write there removes those over an hour old, and
+    nothing else: not a temporary file another process may be writing now, nor a file
+    that is not one of ours, nor a link."""
+    import os
+    import time
+
+    programs = tmp_path / "programs"
+    programs.mkdir()
+    old = programs / ".0123abcd.xla.jx-k2_9zq1a.tmp"
+    young = programs / ".4567ef01.jaxexport.jx-abcdefgh.tmp"
+    theirs = programs / ".notes.personal.tmp"
+    for p in (old, young, theirs):
+        p.write_bytes(b"half a program")
+    link = programs / ".89ab.xla.jx-linklink.tmp"
+    link.symlink_to(theirs)
+    hours_ago = time.time() - 2 * engine.STALE_TEMPORARY_S
+    for p in (old, theirs):
+        os.utime(p, (hours_ago, hours_ago))
+    os.utime(link, (hours_ago, hours_ago), follow_symlinks=False)
+    engine._write_whole(programs / "feed.jaxexport", b"a program")
+    assert (programs / "feed.jaxexport").read_bytes() == b"a program"
+    assert sorted(p.name for p in programs.iterdir()) == sorted(
+        [young.name, theirs.name, link.name, "feed.jaxexport"])
+    old.write_bytes(b"")  # once a process and folder: a later write does not look again
+    os.utime(old, (hours_ago, hours_ago))
+    engine._write_whole(programs / "feed.jaxexport", b"again")
+    assert old.exists()
