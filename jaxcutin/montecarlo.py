@@ -305,10 +305,14 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
     run = Run(cases, **settings)
     out = check_out(out, run)
     rank, size = processes()
-    with io.RunLock(out, "Monte Carlo", rank, size, tidy=True) as lock:
+    lock = io.RunLock(out, "Monte Carlo", rank, size, tidy=True)
+    with lock:  # a single process tidies on acquiring, a jax.distributed run's last on release
         if lock.removed and progress is not None:
             progress(lock.removed_line())
-        return _montecarlo(run, out, rank, size, progress, bar)
+        result = _montecarlo(run, out, rank, size, progress, bar)
+    if size > 1 and lock.removed and progress is not None:
+        progress(lock.removed_line())
+    return result
 
 
 def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):

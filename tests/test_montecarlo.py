@@ -174,6 +174,29 @@ def test_a_jax_distributed_runs_last_process_removes_the_temporaries(tmp_path):
     assert left.exists()  # only where asked (io.check_unlocked does not tidy)
 
 
+def test_a_jax_distributed_runs_last_process_logs_what_it_removed(tmp_path, monkeypatch):
+    """The run's log says which files the last process removed (after its chunks, when it
+    releases the folder); the other processes' logs say nothing of them."""
+    from jaxcutin import montecarlo as mc
+
+    left = tmp_path / ".manifest.json.jx-abcdefgh.tmp"  # a killed run's, before any chunk
+    left.write_bytes(b"half")
+    monkeypatch.setattr(mc, "_montecarlo", lambda *a: "estimate")  # the chunks: not run here
+    other = jaxcutin.io.RunLock(tmp_path, "Monte Carlo", 0, 2, tidy=True).acquire()
+    logs = {0: [], 1: []}
+    monkeypatch.setattr(mc, "processes", lambda: (1, 2))
+    assert mc.montecarlo(100, tmp_path, logs[1].append, chunk=50) == "estimate"
+    assert left.exists() and logs[1] == []  # process 0 still holds the folder
+    other.release()  # alone by then: removes it (a process without a log here)
+    assert not left.exists()
+    left.write_bytes(b"half")  # another killed run's; process 0 now comes last
+    monkeypatch.setattr(mc, "processes", lambda: (0, 2))
+    assert mc.montecarlo(100, tmp_path, logs[0].append, chunk=50) == "estimate"
+    assert not left.exists()
+    assert logs[0] == ["removed 1 temporary file an interrupted run left: "
+                       ".manifest.json.jx-abcdefgh.tmp"]
+
+
 def test_no_temporary_is_removed_without_the_lock(tmp_path, monkeypatch):
     """On a file system without locks (flock: ENOLCK) the run goes on unguarded, and then
     another run's temporary files may be live: none is removed; nor by a run refused
