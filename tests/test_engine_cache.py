@@ -99,7 +99,8 @@ def _equal(a, b):
         assert np.array_equal(a[k], b[k], equal_nan=True), k
 
 
-@pytest.mark.parametrize("model", ["CC_human_driver", "DBN"])
+# the DBN's: three fresh DBN compiles (traced, exported, read back), 14 to 18 s: slow tier
+@pytest.mark.parametrize("model", ["CC_human_driver", pytest.param("DBN", marks=pytest.mark.slow)])
 def test_the_exported_program_gives_the_traced_ones_outputs(cache, monkeypatch, model, traced,
                                                             primed):
     first = primed(model, cache.parent)  # traced, exported (and compiled) from empty

@@ -13,6 +13,11 @@ import pytest
 import jaxcutin
 from jaxcutin.models import cc_human_driver
 
+# a pip install of the example (about 8 s) and a jaxcutin process per test: slow tier (the
+# fast tier registers a model in-process, test_house's sixth, and test_engine_cache checks
+# that a plugin's program is traced, not exported)
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = ROOT / "examples" / "plugin-model"
 
