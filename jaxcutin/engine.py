@@ -947,23 +947,37 @@ def _code_hash() -> str:
 
 def _export_path(static, leaves, in_tree):
     """Where the exported program of these inputs lives (None: not cached)."""
+    scn, model, scn_static, trace = static
+    if not _exportable(scn, model):
+        return None
+    return _program_path((scn.name, type(scn).__qualname__, _describe_model(model), scn_static,
+                          trace), leaves, in_tree)
+
+
+def _exportable(scn, model: SafetyModel) -> bool:
+    """Whether a program of ``model`` in ``scn`` is exported and kept in the cache folder:
+    the cache on, one device, the exact arithmetic (:mod:`jaxcutin.ops`), a built-in
+    model and scenario, and no custom call (the DBN's opt-in kernel)."""
+    return not (jax.config.jax_compilation_cache_dir is None or jax.local_device_count() > 1
+                or type(ops.current()) is not ops.Exact or not _built_in(scn, model)
+                or (model.prepass is not None and _kernel_on()))
+
+
+def _program_path(parts: tuple, leaves, in_tree):
+    """The file of a program traced from ``parts`` (what its trace depends on besides its
+    inputs: the scenario, the model, the static values) and inputs of these shapes,
+    keyed also by the package's code, JAX's version and the flags."""
     import os
     from pathlib import Path
 
-    folder = jax.config.jax_compilation_cache_dir  # None where the cache is off
-    scn, model, scn_static, trace = static
-    if (folder is None or jax.local_device_count() > 1 or type(ops.current()) is not ops.Exact
-            or not _built_in(scn, model) or (model.prepass is not None and _kernel_on())):
-        return None
     import jaxlib
 
     desc = repr((EXPORT_FORMAT, _code_hash(), jax.__version__, jaxlib.__version__,
                  jax.default_backend(),
-                 os.environ.get("XLA_FLAGS", ""), jax.config.jax_enable_x64, scn.name,
-                 type(scn).__qualname__, _describe_model(model), scn_static, trace, str(in_tree),
-                 [(np.shape(x), x.dtype.name) for x in leaves]))
+                 os.environ.get("XLA_FLAGS", ""), jax.config.jax_enable_x64, *parts,
+                 str(in_tree), [(np.shape(x), x.dtype.name) for x in leaves]))
     name = f"{hashlib.sha256(desc.encode()).hexdigest()[:32]}.jaxexport"
-    return Path(folder) / "programs" / name
+    return Path(jax.config.jax_compilation_cache_dir) / "programs" / name
 
 
 def _kernel_on() -> bool:
@@ -1008,11 +1022,13 @@ def _without_source_lines():
         return contextlib.nullcontext()
 
 
-def _export(static, leaves, in_tree, path):
+def _export(trace, leaves, in_tree, path):
+    """Trace ``trace`` (a function of the inputs' tree) on these inputs' shapes, export it
+    and write it to ``path``: ``(exported, its bytes)``."""
     from jax import export
 
     def flat(*xs):
-        return _run(*static, *jax.tree.unflatten(in_tree, xs))
+        return trace(*jax.tree.unflatten(in_tree, xs))
 
     with _without_source_lines():
         exp = export.export(jax.jit(flat))(
@@ -1157,15 +1173,22 @@ def _compile(static, args):
     path = _export_path(static, leaves, in_tree)
     if path is None:
         return _run.lower(*static, *args).compile()
+    return _from_cache(path, lambda *a: _run(*static, *a), leaves, in_tree)
+
+
+def _from_cache(path, trace, leaves, in_tree):
+    """The program ``trace`` of these inputs through the cache folder's ``path``: its kept
+    executable, else its export compiled (and kept), else traced, exported and compiled
+    (and kept). Returns a function of the inputs' tree."""
     data, exp = _read(path), None
     if data is None:  # not exported yet: traced now (its executable may be kept all the same)
-        exp, data = _export(static, leaves, in_tree, path)
+        exp, data = _export(trace, leaves, in_tree, path)
     exe = _executable_path(path, data)
 
     def from_export(keep: bool):
         got, at = exp or _deserialize(data), exe
         if got is None:  # a damaged export: traced anew
-            got, again = _export(static, leaves, in_tree, path)
+            got, again = _export(trace, leaves, in_tree, path)
             at = _executable_path(path, again)
         _listen_for_cache_hits()
         hits = _CACHE_HITS.count
@@ -1180,6 +1203,26 @@ def _compile(static, args):
     else:
         compiled = from_export(keep=True)
     return lambda *a: compiled(*jax.tree.leaves(a))
+
+
+def program(tag: str, scn, model: SafetyModel, statics: tuple, fn, args: tuple):
+    """``fn(*args)`` (a jitted function of arrays; ``statics``: every other value its trace
+    depends on, hashable) compiled once a process, and for a built-in model also traced
+    once: exported to the cache folder and its executable kept, as the scans are
+    (:func:`prepare`). ``tag`` names the program's kind (``module.function``). Returns a
+    function of ``args``' tree (outputs as ``fn``'s). Where nothing may be cached (a plugin,
+    the cache off, several devices) it is ``fn``, called as it is."""
+    leaves, in_tree = jax.tree.flatten(args)
+    leaves = [np.asarray(x) if not isinstance(x, jax.Array) else x for x in leaves]
+    if not _exportable(scn, model):
+        return fn
+    parts = (tag, scn.name, type(scn).__qualname__, _describe_model(model), statics)
+    key = (tag, scn, model, statics, str(in_tree),
+           tuple((np.shape(x), x.dtype.name) for x in leaves))
+    made, _ = _COMPILED.get_or_make(
+        key, lambda: _from_cache(_program_path(parts, leaves, in_tree), fn, leaves, in_tree))
+    return lambda *a: made(*[x if isinstance(x, jax.Array) else np.asarray(x)
+                             for x in jax.tree.leaves(a)])
 
 
 def run(scn, model: SafetyModel, cases, params=None, trace: bool = False):

@@ -371,3 +371,82 @@ def test_a_killed_writers_temporary_files_are_removed_at_the_first_write(tmp_pat
     os.utime(old, (hours_ago, hours_ago))
     engine._write_whole(programs / "feed.jaxexport", b"again")
     assert old.exists()
+
+
+def test_any_program_of_a_built_in_model_is_traced_once(cache, monkeypatch):
+    """``engine.program``: another kind of program (the falsifier's score and gradient)
+    goes through the cache folder as the scans do: exported and kept on its first call,
+    then read back without tracing, giving the traced function's outputs; its statics
+    and its kind are in its key; a plugin's program is the function itself."""
+    import jax
+    import jax.numpy as jnp
+
+    scn, cc = scenarios.get("cut_in"), models.get("CC_human_driver")
+    p = cc.params_cls()
+    calls = []
+
+    def make(k):
+        @jax.jit
+        def fn(x, p):
+            calls.append(k)  # runs when traced
+            return jnp.sin(x) * p.critical_ttc_s + k, x.sum()
+        return fn
+
+    x = jnp.linspace(0.0, 3.0, 7)
+    want = make(2.0)(x, p)
+    calls.clear()
+    got = engine.program("tests.fn", scn, cc, (2.0,), make(2.0), (x, p))(x, p)
+    assert calls == [2.0]  # traced once, to export it
+    assert len(list(cache.glob("*.jaxexport"))) == len(list(cache.glob("*.xla"))) == 1
+    _equal(dict(enumerate(map(np.asarray, want))), dict(enumerate(map(np.asarray, got))))
+    engine._COMPILED.clear()  # as a new process finds the folder
+    monkeypatch.setattr(engine, "_export", _fail)
+    monkeypatch.setattr(engine, "_deserialize", _fail)
+    again = engine.program("tests.fn", scn, cc, (2.0,), make(2.0), (x, p))(x, p)
+    assert calls == [2.0]
+    _equal(dict(enumerate(map(np.asarray, want))), dict(enumerate(map(np.asarray, again))))
+    monkeypatch.undo()
+    for statics, tag in (((3.0,), "tests.fn"), ((2.0,), "tests.other")):
+        engine.program(tag, scn, cc, statics, make(statics[0]), (x, p))(x, p)
+    assert len(list(cache.glob("*.jaxexport"))) == 3
+    plugin = dataclasses.replace(cc, react=lambda p, s, o, chk: (o.ego_v_mps, s))
+    fn = make(2.0)
+    assert engine.program("tests.fn", scn, plugin, (2.0,), fn, (x, p)) is fn
+    assert len(list(cache.glob("*.jaxexport"))) == 3
+
+
+@pytest.mark.slow
+def test_the_falsifiers_score_program_read_back_gives_the_jits_bits(tmp_path):
+    """The gradient search's score and gradient through ``engine.program`` (exported, then
+    its kept executable, then its export read back) equal the jitted function's, bit for
+    bit, relaxed and exact."""
+    import jax.numpy as jnp
+
+    from jaxcutin import falsify
+    from jaxcutin.scenarios import cut_in as sc
+
+    cases = pd.DataFrame({"ego_kmh": [100.0, 90.0, 120.0], "cut_in_kmh": [70.0, 80.0, 60.0],
+                          "long_dist": [30.0, 25.0, 60.0], "lat_vel": [0.8, 1.2, 0.5]})
+    m = models.get("RSS")
+    static = sc.bucket_lead(int(sc.lead_in_length(np.array([1.7]))[0]))
+    lead, lat = falsify._integers(cases)
+    x = jnp.asarray(cases.to_numpy())
+    scn = scenarios.get("cut_in").crash_only()
+    for smooth, tau in ((True, 0.3), (False, 1.0)):
+        args = (x, lead, lat, np.ones(3, bool), m.params_cls(), jnp.asarray(tau))
+
+        def fn(*a, smooth=smooth):
+            return falsify._score_grad(*a, model=m, static=static, smooth=smooth)
+
+        want = dict(enumerate(map(np.asarray, fn(*args))))
+        folder = tmp_path / str(smooth)
+        with _cache_in(folder) as programs:
+            for step in ("exported", "kept", "export read"):
+                if step == "export read":
+                    for exe in programs.glob("*.xla"):
+                        exe.unlink()
+                engine._COMPILED.clear()
+                got = engine.program("jaxcutin.falsify._score_grad", scn, m, (static, smooth),
+                                     fn, args)(*args)
+                _equal(want, dict(enumerate(map(np.asarray, got))))
+            assert len(list(programs.glob("*.jaxexport"))) == 1
