@@ -61,6 +61,16 @@ def unroll_for(n_pad: int) -> int:
     return 1 if n_pad <= SMALL_BATCH else UNROLL
 
 
+# Small batches also run a scenario's lead-in and main phases as one loop (the lead-in's
+# code, whose selects then stay in every step): XLA compiles the step once instead of
+# twice, 10 to 40 % faster, and the results are the same bits (the selects pick what the
+# main phase computes; docs/development.md, 2026-12-25). On both grids one loop ran 3 to
+# 22 % slower (CC_human_driver and the DBN the most), so larger batches keep two.
+def one_loop_for(n_pad: int) -> bool:
+    """Whether a batch of ``n_pad`` (padded) cases runs its phases as one loop."""
+    return n_pad <= SMALL_BATCH
+
+
 class Scene(NamedTuple):
     """What a scenario gives the engine at loop index ``k`` (one case, scalars)."""
 
@@ -253,7 +263,7 @@ def initial_carry(scn, model: SafetyModel, static, params, c):
 
 
 def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_at=None,
-                  q=None, unroll: int = UNROLL):
+                  q=None, unroll: int = UNROLL, one_loop: bool = False):
     """One case over the whole horizon: its outcome (a dict) and, with ``trace``, its rows.
 
     A model with a pre-pass reads it at index ``k`` from ``pre_at(k)``; without
@@ -261,6 +271,9 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
     with perception). ``q``: this case's :class:`~jaxcutin.perception.Sample` (the
     watched vehicle as the model perceives it; None: the exact state). ``unroll``: the
     main phase's steps per loop iteration (:func:`unroll_for`; the same results).
+    ``one_loop``: the lead-in and the main phase in one loop, the lead-in's step (its
+    inputs padded with zeros past it) at every index (:func:`one_loop_for`; the same
+    results).
     """
     if model.prepass is not None and pre_at is None:
         track = scn.lateral_track(c, static)
@@ -298,6 +311,19 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
 
     carry, rows = init, []
     n_steps = scn.n_steps(static)
+    if n_lead and one_loop:  # the lead-in's step throughout: its xs padded past it
+        def pad(a):  # zeros past the lead-in, which its selects never pick there
+            return jnp.concatenate([a, jnp.zeros((n_steps - len(a),) + a.shape[1:], a.dtype)])
+
+        def both(lead, main):  # the perceived values: the two phases' rows, one after another
+            return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), lead, main)
+
+        seen = None if q is None else seen_xs(both(q.lead, q.main),
+                                               both(q.delay_lead, q.delay_main))
+        final, rows_all = jax.lax.scan(
+            lead_body, init, (jnp.arange(n_steps), jax.tree.map(pad, lead_xs), seen),
+            unroll=unroll)
+        return _outcome(scn, model, final, trace, rows_all)
     if n_lead:
         carry, rows_lead = jax.lax.scan(
             lead_body, carry,
@@ -308,6 +334,12 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
         (jnp.arange(n_lead, n_steps), None if q is None else seen_xs(q.main, q.delay_main)),
         unroll=unroll)
     rows.append(rows_main)
+    rows = rows[0] if len(rows) == 1 else jax.tree.map(lambda *r: jnp.concatenate(r), *rows)
+    return _outcome(scn, model, final, trace, rows)
+
+
+def _outcome(scn, model: SafetyModel, final: Carry, trace: bool, rows):
+    """A case's outcome (a dict) from its last carry, and with ``trace`` its rows."""
     out = {
         "crash": final.crash, "cfs": final.cfs, "pfs": final.pfs,
         "peak_decel_mps2": final.peak_decel_mps2, "peak_jerk_mps3": final.peak_jerk_mps3,
@@ -317,10 +349,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
         **scn.outcome(final.world),
         **(model.outcome(final.model_state) if model.outcome is not None else {}),
     }
-    if not trace:
-        return out
-    rows = rows[0] if len(rows) == 1 else jax.tree.map(lambda *r: jnp.concatenate(r), *rows)
-    return out, rows
+    return (out, rows) if trace else out
 
 
 # ---- perception: the watched vehicle's true track, then as perceived -------------------
@@ -508,10 +537,11 @@ def prepasses(scn, model: SafetyModel, static, params, cases, q=None):
     return jax.vmap(one)(params, cases, lat)
 
 
-def with_prepass(scn, model: SafetyModel, static, trace: bool, pre, unroll: int = UNROLL):
+def with_prepass(scn, model: SafetyModel, static, trace: bool, pre, unroll: int = UNROLL,
+                 one_loop: bool = False):
     """``one(params, (case, index, q))``: :func:`simulate_case` reading its pre-pass from
     row ``index`` of ``pre`` (:func:`prepasses`; ``q``: the case's perception sample)."""
-    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll)
+    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll, one_loop=one_loop)
 
     def one(p, ci):
         c, i, *q = ci
@@ -522,11 +552,11 @@ def with_prepass(scn, model: SafetyModel, static, trace: bool, pre, unroll: int 
 
 
 def with_shared_prepass(scn, model: SafetyModel, static, trace: bool, shared,
-                        unroll: int = UNROLL):
+                        unroll: int = UNROLL, one_loop: bool = False):
     """:func:`with_prepass` for the pre-pass of ``shared = (params, cases)``, the
     representative cases of the distinct exact tracks, computed once here."""
     return with_prepass(scn, model, static, trace, prepasses(scn, model, static, *shared),
-                        unroll)
+                        unroll, one_loop)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2, 3))
@@ -537,16 +567,16 @@ def _run(scn, model: SafetyModel, static, trace: bool, params, cases, shared=Non
     pre-pass that cannot be shared (``share=False``, perception) runs per case, in chunks,
     before the loop."""
     axes = (0, 0, None if q is None else percep.Sample.case_axes())
-    unroll = unroll_for(n_cases(params))
+    unroll, one_loop = unroll_for(n_cases(params)), one_loop_for(n_cases(params))
     if shared is not None:
-        one = with_shared_prepass(scn, model, static, trace, shared[:2], unroll)
+        one = with_shared_prepass(scn, model, static, trace, shared[:2], unroll, one_loop)
         return batched(one, model, params, (cases, shared[2], q), axes)
     if model.prepass is not None:
         pre = prepasses(scn, model, static, params, cases, q)
         index = jnp.arange(n_cases(params), dtype=jnp.int32)
-        one = with_prepass(scn, model, static, trace, pre, unroll)
+        one = with_prepass(scn, model, static, trace, pre, unroll, one_loop)
         return batched(one, model, params, (cases, index, q), axes)
-    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll)
+    sim = partial(simulate_case, scn, model, static, trace, unroll=unroll, one_loop=one_loop)
     if q is None:
         return batched(sim, model, params, cases)
     return batched(lambda p, cq: sim(p, cq[0], q=cq[1]), model, params, (cases, q),

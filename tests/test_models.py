@@ -14,6 +14,7 @@ import jaxcutin
 from jaxcutin import engine, models, scenarios
 from jaxcutin.models import cc_human_driver, fsm, reg157, rss
 from jaxcutin.models.base import BrakeState, Obs
+from jaxcutin.perception import Perception
 from jaxcutin.scenarios import cut_in as scenario
 
 from conftest import BASELINES
@@ -165,6 +166,36 @@ def test_one_step_per_loop_iteration_gives_the_bits_of_two(model):
     once, twice = run(1), run(2)
     for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(twice), strict=True):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+@pytest.mark.parametrize("model, perception", [
+    ("CC_human_driver", None),
+    ("DBN", Perception(pos_sigma_m=0.3, speed_sigma_mps=0.2, latency_s=0.2,
+                       latency_mode="poisson")),
+    *(pytest.param(m, p, marks=pytest.mark.slow) for m in BASELINES[:2] + ["Reg157", "DBN"]
+      for p in (None, Perception(pos_sigma_m=0.2)))])
+def test_one_loop_gives_the_bits_of_two_phases(model, perception, monkeypatch):
+    """Small batches run the lead-in and the main phase as one loop (the lead-in's step
+    throughout: it compiles once), larger ones as two: every bit of the outcomes and the
+    per-step rows is the same, with perception too (its two phases' draws and delays
+    joined)."""
+    assert engine.one_loop_for(engine.SMALL_BATCH) and not engine.one_loop_for(
+        engine.SMALL_BATCH + 1)
+    monkeypatch.setattr(engine, "_export_path", lambda *a: None)  # nothing read back
+
+    def run(one_loop):  # traced anew with the choice forced
+        engine._COMPILED.clear()
+        jax.clear_caches()
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(engine, "one_loop_for", lambda n_pad: one_loop)
+            steps, out = jaxcutin.api.traces(model, CASES.iloc[:3], perception=perception,
+                                             seed=4)
+        return steps, out
+
+    (s1, o1), (s2, o2) = run(True), run(False)
+    pd.testing.assert_frame_equal(s1, s2, check_exact=True)
+    pd.testing.assert_frame_equal(o1, o2, check_exact=True)
+    assert s1["case"].nunique() == 3 and s1["ego_v_mps"].notna().all()
 
 
 @pytest.mark.parametrize("model", BASELINES)

@@ -171,7 +171,12 @@ class Scenario:
     # ---- kernel (pure, one case's scalars; see the module docstring) -------------------
     def start(self, c, static):
         """``(ego_x0_m, world, n_lead, lead_xs)``: the ego's first sample, the scenario's
-        own state, and a lead-in phase (its length and per-index inputs; ``0, None``)."""
+        own state, and a lead-in phase (its length and per-index inputs; ``0, None``).
+        The engine runs a small batch's lead-in and main phase as one loop
+        (:func:`jaxcutin.engine.one_loop_for`): :meth:`observe` and :meth:`advance` then
+        get a lead sample at every index, zeros past ``n_lead``, and must give there what
+        they give without one (select the lead-in's values by the index, as ``cut_in``
+        does); ``tests/test_models.py`` checks the bits."""
         raise NotImplementedError
 
     def n_steps(self, static) -> int:
