@@ -20,7 +20,8 @@ The engine owns the rest, written once for every scenario and model:
 
 Every case runs the same fixed number of steps and masks freeze it after its end,
 so a batch is one ``lax.scan`` (a lead-in phase first where the scenario has one,
-then the main phase), one ``vmap`` over cases (in chunks for models with a large
+then the main phase; one loop for both in small batches, :func:`one_loop_for`), one
+``vmap`` over cases (in chunks for models with a large
 state), compiled once per shape (:func:`prepare`).
 
 The engine receives :class:`~jaxcutin.models.base.SafetyModel` and
@@ -62,10 +63,12 @@ def unroll_for(n_pad: int) -> int:
 
 
 # Small batches also run a scenario's lead-in and main phases as one loop (the lead-in's
-# code, whose selects then stay in every step): XLA compiles the step once instead of
-# twice, 10 to 40 % faster, and the results are the same bits (the selects pick what the
-# main phase computes; docs/development.md, 2026-12-25). On both grids one loop ran 3 to
-# 22 % slower (CC_human_driver and the DBN the most), so larger batches keep two.
+# code, whose selects then stay in every step; scenarios with Scenario.one_loop_safe):
+# XLA compiles the step once instead of twice, 16 to 41 % faster, and the results were
+# the same bits (the selects pick what the main phase computes; tested, not guaranteed:
+# in the gradient programs, which keep two loops, some last bits moved;
+# docs/development.md, 2026-12-25). On both grids one loop ran 3 to 22 % slower
+# (CC_human_driver and the DBN the most), so larger batches keep two.
 def one_loop_for(n_pad: int) -> bool:
     """Whether a batch of ``n_pad`` (padded) cases runs its phases as one loop."""
     return n_pad <= SMALL_BATCH
@@ -153,7 +156,9 @@ def _select(mask, new, old):
 def step(scn, model: SafetyModel, params, c, carry: Carry, k, lead, pre=None, seen=None):
     """Loop index ``k`` of one case: the scene at ``k`` and the control step ``k -> k+1``.
 
-    ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None;
+    ``lead`` is the scenario's lead-in sample at ``k`` in the lead-in phase, else None
+    (in one loop, :func:`one_loop_for`, the lead-in's inputs at every index, zeros past
+    it);
     ``pre`` the model's pre-pass at ``k`` (``Obs.pre``), if it has one; ``seen`` the
     perception at ``k`` (``(per-channel values, absolute, delay)``,
     :mod:`jaxcutin.perception`), if any: the model reads the watched vehicle as
@@ -311,7 +316,7 @@ def simulate_case(scn, model: SafetyModel, static, trace: bool, params, c, pre_a
 
     carry, rows = init, []
     n_steps = scn.n_steps(static)
-    if n_lead and one_loop:  # the lead-in's step throughout: its xs padded past it
+    if n_lead and one_loop and getattr(scn, "one_loop_safe", False):  # one loop
         def pad(a):  # zeros past the lead-in, which its selects never pick there
             return jnp.concatenate([a, jnp.zeros((n_steps - len(a),) + a.shape[1:], a.dtype)])
 
@@ -1235,24 +1240,34 @@ def _from_cache(path, trace, leaves, in_tree):
     return lambda *a: compiled(*jax.tree.leaves(a))
 
 
-def program(tag: str, scn, model: SafetyModel, statics: tuple, fn, args: tuple):
-    """``fn(*args)`` (a jitted function of arrays; ``statics``: every other value its trace
-    depends on, hashable) compiled once a process, and for a built-in model also traced
-    once: exported to the cache folder and its executable kept, as the scans are
-    (:func:`prepare`). ``tag`` names the program's kind (``module.function``). Returns a
-    function of ``args``' tree (outputs as ``fn``'s). Where nothing may be cached (a plugin,
-    the cache off, several devices) it is ``fn``, called as it is."""
+def run_program(fn, scn, model: SafetyModel, args: tuple, **statics):
+    """``fn(*args, model=model, **statics)``'s outputs, its program compiled once a process
+    and, for a built-in model and a function of this package, traced once: exported to the
+    cache folder and its executable kept, as the scans are (:func:`prepare`; keyed by the
+    function's name, the scenario, every field of the model, ``statics`` and the inputs'
+    shapes). ``fn``: a jitted module-level function whose static arguments are ``model``
+    and ``statics``, by keyword (hashable values that ``repr`` tells apart); ``args``:
+    arrays (Python numbers become float64 or int64 arrays). Elsewhere (a plugin, the cache
+    off, several devices) ``fn`` is called as it is."""
+    call = partial(fn, model=model, **statics)
+    target = getattr(fn, "__wrapped__", fn)
+    if not (_exportable(scn, model) and _package_function(target)):
+        return call(*args)
+    if getattr(target, "__closure__", None):  # its name would not say what it computes
+        raise ValueError(f"{_function_name(target)} closes over values: pass them as statics")
     leaves, in_tree = jax.tree.flatten(args)
-    leaves = [np.asarray(x) if not isinstance(x, jax.Array) else x for x in leaves]
-    if not _exportable(scn, model):
-        return fn
-    parts = (tag, scn.name, type(scn).__qualname__, _describe_model(model), statics)
-    key = (tag, scn, model, statics, str(in_tree),
+    leaves = [x if isinstance(x, jax.Array) else np.asarray(x) for x in leaves]
+    name = _function_name(target)
+    described = tuple(sorted((k, repr(v)) for k, v in statics.items()))
+    key = (name, scn, model, described, str(in_tree),
            tuple((np.shape(x), x.dtype.name) for x in leaves))
-    made, _ = _COMPILED.get_or_make(
-        key, lambda: _from_cache(_program_path(parts, leaves, in_tree), fn, leaves, in_tree))
-    return lambda *a: made(*[x if isinstance(x, jax.Array) else np.asarray(x)
-                             for x in jax.tree.leaves(a)])
+
+    def make():
+        parts = (name, scn.name, type(scn).__qualname__, _describe_model(model), described)
+        return _from_cache(_program_path(parts, leaves, in_tree), call, leaves, in_tree)
+
+    made, _ = _COMPILED.get_or_make(key, make)
+    return made(*leaves)
 
 
 def run(scn, model: SafetyModel, cases, params=None, trace: bool = False):

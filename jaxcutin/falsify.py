@@ -195,18 +195,13 @@ def search_gradient(tr: Tracker, space: rare.Space, name: str, params, protocol:
     def cases_of(z):
         return dist.to_cases(space.x(z))
 
-    def score_grad(smooth_now: bool, args):
-        # traced once: exported to the cache folder with its executable, as the scans are
-        return engine.program(
-            "jaxcutin.falsify._score_grad", scenarios.get("cut_in").crash_only(), m,
-            (static, smooth_now),
-            partial(_score_grad, model=m, static=static, smooth=smooth_now), args)
-
     def relaxed(cases, tau):
         lead, lat = _integers(cases)
         x = jnp.asarray(cases[cols].to_numpy(np.float64))
         args = (x, lead, lat, stop_ok, params, jnp.asarray(float(tau or 1.0)))
-        score, gx = score_grad(bool(tau), args)(*args)
+        # traced once: exported to the cache folder with its executable, as the scans are
+        score, gx = engine.run_program(_score_grad, scenarios.get("cut_in").crash_only(), m,
+                                       args, static=static, smooth=bool(tau))
         return np.asarray(score), np.asarray(gx)
 
     # the cost of a relaxed value-and-gradient in exact simulations, per case: measured

@@ -306,13 +306,14 @@ def montecarlo(cases: int, out, progress: Callable[[str], None] | None = None,
     out = check_out(out, run)
     rank, size = processes()
     lock = io.RunLock(out, "Monte Carlo", rank, size, tidy=True)
-    with lock:  # a single process tidies on acquiring, a jax.distributed run's last on release
-        if lock.removed and progress is not None:
+    try:
+        with lock:  # a single process tidies on acquiring, a distributed run's last on release
+            if lock.removed and progress is not None:
+                progress(lock.removed_line())
+            return _montecarlo(run, out, rank, size, progress, bar)
+    finally:  # also where the run failed: the last process tidied as it let go
+        if size > 1 and lock.removed and progress is not None:
             progress(lock.removed_line())
-        result = _montecarlo(run, out, rank, size, progress, bar)
-    if size > 1 and lock.removed and progress is not None:
-        progress(lock.removed_line())
-    return result
 
 
 def _montecarlo(run: Run, out: Path, rank: int, size: int, progress, bar):

@@ -6,7 +6,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import shutil
+from functools import partial
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
@@ -29,8 +32,6 @@ def _run(model="CC_human_driver"):
 def _cache_in(folder):
     """The compilation cache in ``folder`` (yields its ``programs/``), no program kept in
     memory before or after."""
-    import jax
-
     before = jax.config.jax_compilation_cache_dir
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("JAXCUTIN_CACHE_DIR", str(folder))
@@ -373,55 +374,59 @@ def test_a_killed_writers_temporary_files_are_removed_at_the_first_write(tmp_pat
     assert old.exists()
 
 
-def test_any_program_of_a_built_in_model_is_traced_once(cache, monkeypatch):
-    """``engine.program``: another kind of program (the falsifier's score and gradient)
-    goes through the cache folder as the scans do: exported and kept on its first call,
-    then read back without tracing, giving the traced function's outputs; its statics
-    and its kind are in its key; a plugin's program is the function itself."""
-    import jax
-    import jax.numpy as jnp
+TRACED = []  # _tiny's traces
 
+
+@partial(jax.jit, static_argnames=("model", "k"))
+def _tiny(x, p, *, model, k):
+    TRACED.append(k)  # runs when traced
+    return jnp.sin(x) * p.critical_ttc_s + k, x.sum()
+
+
+def test_any_program_of_a_built_in_model_is_traced_once(cache, monkeypatch):
+    """``engine.run_program``: another kind of program (the falsifier's score and
+    gradient) goes through the cache folder as the scans do: exported and kept at its
+    first call, then read back without tracing, with the function's outputs; its statics
+    and its function are in its key; a plugin's program, or a function from outside the
+    package, is the function called as it is; a closure is refused."""
+    real = engine._package_function
+    monkeypatch.setattr(engine, "_package_function",  # _tiny stands for one of the package
+                        lambda f: f is _tiny.__wrapped__ or real(f))
     scn, cc = scenarios.get("cut_in"), models.get("CC_human_driver")
     p = cc.params_cls()
-    calls = []
-
-    def make(k):
-        @jax.jit
-        def fn(x, p):
-            calls.append(k)  # runs when traced
-            return jnp.sin(x) * p.critical_ttc_s + k, x.sum()
-        return fn
-
     x = jnp.linspace(0.0, 3.0, 7)
-    want = make(2.0)(x, p)
-    calls.clear()
-    got = engine.program("tests.fn", scn, cc, (2.0,), make(2.0), (x, p))(x, p)
-    assert calls == [2.0]  # traced once, to export it
+    want = [np.asarray(a) for a in _tiny(x, p, model=cc, k=2.0)]
+    TRACED.clear()
+    got = engine.run_program(_tiny, scn, cc, (x, p), k=2.0)
+    assert TRACED == [2.0]  # traced once, to export it
     assert len(list(cache.glob("*.jaxexport"))) == len(list(cache.glob("*.xla"))) == 1
-    _equal(dict(enumerate(map(np.asarray, want))), dict(enumerate(map(np.asarray, got))))
+    assert [np.asarray(a).tobytes() for a in got] == [a.tobytes() for a in want]
     engine._COMPILED.clear()  # as a new process finds the folder
-    monkeypatch.setattr(engine, "_export", _fail)
-    monkeypatch.setattr(engine, "_deserialize", _fail)
-    again = engine.program("tests.fn", scn, cc, (2.0,), make(2.0), (x, p))(x, p)
-    assert calls == [2.0]
-    _equal(dict(enumerate(map(np.asarray, want))), dict(enumerate(map(np.asarray, again))))
-    monkeypatch.undo()
-    for statics, tag in (((3.0,), "tests.fn"), ((2.0,), "tests.other")):
-        engine.program(tag, scn, cc, statics, make(statics[0]), (x, p))(x, p)
-    assert len(list(cache.glob("*.jaxexport"))) == 3
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(engine, "_export", _fail)
+        mp.setattr(engine, "_deserialize", _fail)
+        again = engine.run_program(_tiny, scn, cc, (x, p), k=2.0)
+    assert TRACED == [2.0]
+    assert [np.asarray(a).tobytes() for a in again] == [a.tobytes() for a in want]
+    engine.run_program(_tiny, scn, cc, (x, p), k=3.0)
+    assert len(list(cache.glob("*.jaxexport"))) == 2
     plugin = dataclasses.replace(cc, react=lambda p, s, o, chk: (o.ego_v_mps, s))
-    fn = make(2.0)
-    assert engine.program("tests.fn", scn, plugin, (2.0,), fn, (x, p)) is fn
-    assert len(list(cache.glob("*.jaxexport"))) == 3
+    TRACED.clear()
+    engine.run_program(_tiny, scn, plugin, (x, p), k=4.0)
+    assert TRACED == [4.0] and len(list(cache.glob("*.jaxexport"))) == 2  # traced, not kept
+
+    hidden = 5.0
+    inner = jax.jit(lambda x, p, *, model, k: x * hidden, static_argnames=("model", "k"))
+    monkeypatch.setattr(engine, "_package_function", lambda f: True)
+    with pytest.raises(ValueError, match="closes over values"):
+        engine.run_program(inner, scn, cc, (x, p), k=1.0)
 
 
 @pytest.mark.slow
 def test_the_falsifiers_score_program_read_back_gives_the_jits_bits(tmp_path):
-    """The gradient search's score and gradient through ``engine.program`` (exported, then
+    """The gradient search's score and gradient through ``engine.run_program`` (exported, then
     its kept executable, then its export read back) equal the jitted function's, bit for
     bit, relaxed and exact."""
-    import jax.numpy as jnp
-
     from jaxcutin import falsify
     from jaxcutin.scenarios import cut_in as sc
 
@@ -435,10 +440,8 @@ def test_the_falsifiers_score_program_read_back_gives_the_jits_bits(tmp_path):
     for smooth, tau in ((True, 0.3), (False, 1.0)):
         args = (x, lead, lat, np.ones(3, bool), m.params_cls(), jnp.asarray(tau))
 
-        def fn(*a, smooth=smooth):
-            return falsify._score_grad(*a, model=m, static=static, smooth=smooth)
-
-        want = dict(enumerate(map(np.asarray, fn(*args))))
+        want = dict(enumerate(map(np.asarray, falsify._score_grad(
+            *args, model=m, static=static, smooth=smooth))))
         folder = tmp_path / str(smooth)
         with _cache_in(folder) as programs:
             for step in ("exported", "kept", "export read"):
@@ -446,7 +449,7 @@ def test_the_falsifiers_score_program_read_back_gives_the_jits_bits(tmp_path):
                     for exe in programs.glob("*.xla"):
                         exe.unlink()
                 engine._COMPILED.clear()
-                got = engine.program("jaxcutin.falsify._score_grad", scn, m, (static, smooth),
-                                     fn, args)(*args)
+                got = engine.run_program(falsify._score_grad, scn, m, args, static=static,
+                                         smooth=smooth)
                 _equal(want, dict(enumerate(map(np.asarray, got))))
             assert len(list(programs.glob("*.jaxexport"))) == 1

@@ -208,3 +208,27 @@ res["seen_trace"] = jaxcutin.traces("DBN", cases.iloc[:3], perception=seen)[0]
 pickle.dump(res, open(sys.argv[1], "wb"))
 print("devices", jax.device_count(), file=sys.stderr)
 """
+
+
+def test_installed_plugins_are_registered_and_a_broken_one_is_skipped(monkeypatch):
+    """``models.load_plugins`` (what an installed package's entry point reaches; the pip
+    install itself is in the slow tier, tests/test_plugin.py): a plugin's model is
+    registered once, and one that fails to load is skipped with a warning naming it."""
+    sixth = dataclasses.replace(SIXTH, name="Seventh")
+
+    class EntryPoint:
+        def __init__(self, name, value, load):
+            self.name, self.value, self.load = name, value, load
+
+    def broken():
+        raise ImportError("no module named 'nowhere'")
+
+    points = [EntryPoint("Seventh", "pkg:MODEL", lambda: sixth),
+              EntryPoint("Broken", "nowhere:MODEL", broken)]
+    monkeypatch.setattr(models, "entry_points", lambda group: points
+                        if group == models.ENTRY_POINT_GROUP else [])
+    monkeypatch.setattr(models, "_plugins_loaded", False)
+    monkeypatch.setattr(models, "REGISTRY", dict(models.REGISTRY))
+    with pytest.warns(UserWarning, match=r"plugin 'Broken' \(nowhere:MODEL\) not loaded"):
+        assert "Seventh" in models.names()
+    assert models.get("Seventh") is sixth and "Broken" not in models.names()

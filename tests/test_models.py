@@ -182,20 +182,36 @@ def test_one_loop_gives_the_bits_of_two_phases(model, perception, monkeypatch):
     assert engine.one_loop_for(engine.SMALL_BATCH) and not engine.one_loop_for(
         engine.SMALL_BATCH + 1)
     monkeypatch.setattr(engine, "_export_path", lambda *a: None)  # nothing read back
+    loops, compile_ = [], engine._compile
+
+    def counted(static, args):  # the scans' loops in the lowered program
+        loops.append(engine._run.lower(*static, *args).as_text().count("stablehlo.while"))
+        return compile_(static, args)
 
     def run(one_loop):  # traced anew with the choice forced
         engine._COMPILED.clear()
         jax.clear_caches()
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(engine, "one_loop_for", lambda n_pad: one_loop)
+            mp.setattr(engine, "_compile", counted)
             steps, out = jaxcutin.api.traces(model, CASES.iloc[:3], perception=perception,
                                              seed=4)
-        return steps, out
+            # the crash-only scenario (Monte Carlo, rare events), whole-horizon protocol
+            lean = None if perception else jaxcutin.sweep(
+                models=[model], cases=CASES, protocol="full", measures=False)
+        return steps, out, lean
 
-    (s1, o1), (s2, o2) = run(True), run(False)
-    pd.testing.assert_frame_equal(s1, s2, check_exact=True)
-    pd.testing.assert_frame_equal(o1, o2, check_exact=True)
-    assert s1["case"].nunique() == 3 and s1["ego_v_mps"].notna().all()
+    try:
+        two, one = run(False), run(True)
+    finally:  # the two-loop programs were traced under the patch: not to be kept
+        engine._COMPILED.clear()
+        jax.clear_caches()
+    for a, b in zip(one, two, strict=True):
+        if a is not None:
+            pd.testing.assert_frame_equal(a, b, check_exact=True)
+    half = len(loops) // 2
+    assert all(x == y - 1 for x, y in zip(loops[half:], loops[:half], strict=True)), loops
+    assert one[0]["case"].nunique() == 3 and one[0]["ego_v_mps"].notna().all()
 
 
 @pytest.mark.parametrize("model", BASELINES)

@@ -17,7 +17,9 @@ Kernel methods (pure, scalars of one case; called inside the jitted scan):
 
 ``start(c, static) -> (ego_x0_m, world, n_lead, lead_xs)``
     the ego's first sample, the scenario's own state, and a lead-in phase (its
-    length and per-index inputs; ``0, None`` for none).
+    length and per-index inputs; ``0, None`` for none). ``observe`` and ``advance``
+    get ``lead`` None in the main phase; with ``one_loop_safe`` a small batch runs
+    the lead-in's step at every index instead (``lead`` zeros past ``n_lead``).
 ``n_steps(static) -> int``
     loop indices of the whole scan (lead-in included).
 ``observe(c, carry, k, lead) -> Scene``
@@ -103,6 +105,10 @@ class Scenario:
     # (:meth:`crash_only` leaves them unfolded; a Monte Carlo run without them drops them)
     measure_columns: tuple[str, ...] = ()
     horizon_steps: int = 0  # loop steps of one case (the trace's "of N")
+    # whether a small batch may run the lead-in and the main phase as one loop: the
+    # lead-in's observe and advance at every index (see start); opt-in, so a scenario
+    # written for two phases (lead None in the second) keeps them
+    one_loop_safe: bool = False
     # one-case's flags for each case column
     one_case_flags: Mapping[str, str] = {}
     # crash maps: (rows, columns) of each model's panel, and its colour-bar label
@@ -172,11 +178,12 @@ class Scenario:
     def start(self, c, static):
         """``(ego_x0_m, world, n_lead, lead_xs)``: the ego's first sample, the scenario's
         own state, and a lead-in phase (its length and per-index inputs; ``0, None``).
-        The engine runs a small batch's lead-in and main phase as one loop
-        (:func:`jaxcutin.engine.one_loop_for`): :meth:`observe` and :meth:`advance` then
-        get a lead sample at every index, zeros past ``n_lead``, and must give there what
-        they give without one (select the lead-in's values by the index, as ``cut_in``
-        does); ``tests/test_models.py`` checks the bits."""
+        With :attr:`one_loop_safe` the engine runs a small batch's lead-in and main phase
+        as one loop (:func:`jaxcutin.engine.one_loop_for`): :meth:`observe` and
+        :meth:`advance` then get a lead sample at every index, zeros past ``n_lead``, and
+        must give there what they give without one (select the lead-in's values by the
+        index, as ``cut_in`` does). That the bits are then the same is what XLA's
+        compiles gave, not a guarantee: ``tests/test_models.py`` checks it."""
         raise NotImplementedError
 
     def n_steps(self, static) -> int:

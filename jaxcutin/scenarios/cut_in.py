@@ -304,7 +304,9 @@ def lead_in(c: CutInCases, size: int) -> Lead:
 def cut_in_state(c: CutInCases, lead: LeadSample | None, w: World, k):
     """The cut-in car's sample at index ``k``: lead-in, start state, or main profile.
 
-    ``lead`` is None in the scan's second phase, where every case is past its lead-in.
+    ``lead`` is None in the scan's second phase, where every case is past its lead-in;
+    where a small batch runs one loop it is zeros there, and the selects by ``k`` give
+    the main profile's values all the same.
     """
     m = k - c.lead_len - 1  # index into the 350-sample main profile
     vy = jnp.where(m < c.lat_steps, -c.lat_vel_mps, jnp.zeros_like(c.lat_vel_mps))
@@ -453,6 +455,7 @@ class CutIn(Scenario):
     measures_ttc = True
     measures = True  # fold the crash severity and criticality measures (crash_only: off)
     horizon_steps = HORIZON_SAMPLES
+    one_loop_safe = True  # cut_in_state and advance select the lead-in's values by k
     result_columns = (
         "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
         "crash", "crash_type", "impact_speed_kmh", "impact_type", "min_ttc", "ended_early",
@@ -499,7 +502,8 @@ class CutIn(Scenario):
 
     def start(self, c: CutInCases, static: int):
         # Phase 1 covers every lead-in (indices 0..max_lead), phase 2 the rest, where
-        # every case is in its main profile and the lead-in selects drop out.
+        # every case is in its main profile and the lead-in selects drop out (a small
+        # batch runs phase 1's step throughout: engine.one_loop_for).
         n_lead = static + 1
         lead = lead_in(c, n_lead)
         zero = jnp.zeros((), c.ego_v_mps.dtype)
