@@ -10,11 +10,11 @@ configure_xla_flags()
 configure_jax()
 
 from . import engine, models, paper, scenarios  # noqa: E402
-from .api import crash_table, lane_trace, summary, sweep, trace, traces  # noqa: E402
+from .api import crash_table, lane_trace, summary, sweep, sweeps, trace, traces  # noqa: E402
 from .boundaries import boundary  # noqa: E402
 from .perception import Perception  # noqa: E402
 from .tuning import tune  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["Perception", "boundary", "crash_table", "engine", "lane_trace", "models", "paper",
-           "scenarios", "summary", "sweep", "trace", "traces", "tune"]
+           "scenarios", "summary", "sweep", "sweeps", "trace", "traces", "tune"]

@@ -254,19 +254,55 @@ def sweep(
     Returns a frame with the scenario's ``result_columns``; ``df.attrs["timing"]`` holds
     each model's compile and run seconds (summed over draws).
     """
+    return sweeps(scenario, speed_range, models, cases, params, dtype, progress, (protocol,),
+                  perception, draws, seed, measures)[protocol]
+
+
+def reads_protocol(model) -> bool:
+    """Whether the protocol can change ``model``'s results: it is the per-case leaf
+    ``stop_ok``, which only a model that ends cases early reads (CC_human_driver, the
+    DBN); FSM, RSS and Reg157 give the same rows under every protocol."""
+    return bool(_model(model).stops_early)
+
+
+def sweeps(
+    scenario: str = "cut_in",
+    speed_range: str = "all",
+    models: Iterable[str] | str | None = None,
+    cases: pd.DataFrame | None = None,
+    params: Mapping | None = None,
+    dtype: str = "float64",
+    progress: Callable[[str], None] | None = None,
+    protocols: Iterable[str] = PROTOCOLS,
+    perception: percep.Perception | Mapping | None = None,
+    draws: int = 1,
+    seed: int = 0,
+    measures: bool = True,
+) -> dict[str, pd.DataFrame]:
+    """:func:`sweep` under each of ``protocols``: ``{protocol: frame}``, each frame what
+    ``sweep(protocol=...)`` gives, row for row and bit for bit. A model that never ends
+    a case early (:func:`reads_protocol`) runs once, under the first protocol; its rows
+    under the others are those rows with their ``protocol`` relabelled, and its timing
+    there is zero."""
     scn = check_scenario(scenario)  # the scenario and the models, looked up once
     chosen = resolve_models(scn, models)
     names = list(chosen)
     check_dtype(dtype)
-    check_protocol(protocol, scn)
+    protocols = list(dict.fromkeys([protocols] if isinstance(protocols, str) else protocols))
+    if not protocols:
+        raise ValueError("protocols must name at least one protocol")
+    for protocol in protocols:
+        check_protocol(protocol, scn)
     all_params = check_params(chosen, params)
     perception, draws, seed = check_perception(perception, draws, seed)
     check_measures(scn, measures)
     frame = scn.case_frame(speed_range, cases)
+    first = protocols[0]
 
-    parts, timing = [], {n: {"compile_s": 0.0, "run_s": 0.0} for n in names}
+    parts = {p: [] for p in protocols}
+    timing = {p: {n: {"compile_s": 0.0, "run_s": 0.0} for n in names} for p in protocols}
     for draw in range(draws):
-        def one(name, draw=draw):
+        def one(name, draw=draw, protocol=first):
             t0 = time.perf_counter()
             made = prepare(scn, chosen[name], frame, all_params[name], dtype, protocol,
                            perception=perception, seed=seed, draw=draw, measures=measures)
@@ -275,28 +311,42 @@ def sweep(
         # exact runs compile their programs side by side (XLA's compiler releases the GIL);
         # perception's draws share a sample between models, so they prepare in turn
         prepared = in_threads(one, names) if perception is None else map(one, names)
-        for name, ((execute, extra), compile_s) in zip(names, prepared, strict=True):
+        for name, made in zip(names, prepared, strict=True):
             model = chosen[name]
-            t1 = time.perf_counter()
-            out = execute()  # host arrays: the run has finished
-            t2 = time.perf_counter()
-            timing[name]["compile_s"] += compile_s
-            timing[name]["run_s"] += t2 - t1
-            if progress:
-                at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
-                progress(f"{name}{at}: compiled in {compile_s:.2f} s, ran {len(frame):,} cases "
-                         f"in {t2 - t1:.2f} s")
-            res = scn.result_frame(model, frame, extra, out, protocol)
-            if not measures:  # never folded: left out, not NaN that reads as a result
-                res = res.drop(columns=list(scn.measure_columns), errors="ignore")
-            if perception is not None:
-                res = with_perception_columns(res, model, out, perception, seed, draw)
-            parts.append(res)
+            res = None
+            for protocol in protocols:
+                if protocol != first and not reads_protocol(model):
+                    parts[protocol].append(res.assign(protocol=protocol))
+                    if progress:
+                        progress(f"{name}: protocol {protocol} is protocol {first}'s run "
+                                 f"({name} never ends a case early)")
+                    continue
+                (execute, extra), compile_s = made if protocol == first else one(
+                    name, protocol=protocol)
+                t1 = time.perf_counter()
+                out = execute()  # host arrays: the run has finished
+                t2 = time.perf_counter()
+                timing[protocol][name]["compile_s"] += compile_s
+                timing[protocol][name]["run_s"] += t2 - t1
+                if progress:
+                    at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
+                    under = f" (protocol {protocol})" if len(protocols) > 1 else ""
+                    progress(f"{name}{at}{under}: compiled in {compile_s:.2f} s, ran "
+                             f"{len(frame):,} cases in {t2 - t1:.2f} s")
+                res = scn.result_frame(model, frame, extra, out, protocol)
+                if not measures:  # never folded: left out, not NaN that reads as a result
+                    res = res.drop(columns=list(scn.measure_columns), errors="ignore")
+                if perception is not None:
+                    res = with_perception_columns(res, model, out, perception, seed, draw)
+                parts[protocol].append(res)
     release_samples()
-    result = pd.concat(parts, ignore_index=True)
-    result.attrs["timing"] = timing
-    result.attrs["scenario"] = scn.name
-    return result
+    results = {}
+    for protocol in protocols:
+        result = pd.concat(parts[protocol], ignore_index=True)
+        result.attrs["timing"] = timing[protocol]
+        result.attrs["scenario"] = scn.name
+        results[protocol] = result
+    return results
 
 
 def release_samples() -> None:

@@ -192,6 +192,14 @@ def boundary(pairs: Sequence[tuple[float, float]] | str = "grid",
     t0 = time.perf_counter()
     rows, sweeps, cases_run = [], 0, 0
     for name, proto in itertools.product(names, protocols):
+        if proto != protocols[0] and not api.reads_protocol(name):
+            # the same crashes under every protocol: the first protocol's rows, relabelled
+            rows += [dict(r, protocol=proto) for r in rows
+                     if r["model"] == name and r["protocol"] == protocols[0]]
+            if progress:
+                progress(f"{name}, {proto}: the intervals of {protocols[0]} ({name} never "
+                         "ends a case early)")
+            continue
         p = all_params[name]
         li = np.repeat(np.arange(n_lines), n_coarse)
         coarse = _outcomes(name, line_cases(lines, li, np.tile(gaps, n_lines)), p, proto, dtype)

@@ -425,6 +425,13 @@ def start_worker():
     return pool
 
 
+def _rc() -> dict:
+    """This process's matplotlib settings for a worker: none where it has not imported
+    matplotlib (both then draw with the defaults), so that it need not import it first."""
+    mpl = sys.modules.get("matplotlib")
+    return {} if mpl is None else dict(_plt().rcParams)
+
+
 def _with_rc(rc: dict, fn, *args):
     import matplotlib
 
@@ -435,16 +442,21 @@ def _with_rc(rc: dict, fn, *args):
 WORKER_TIMEOUT_S = 600  # a job the second process has not finished by then is run here
 
 
-def run_jobs(jobs: dict, worker, remote) -> dict:
-    """``{name: fn(*args)}`` for ``jobs = {name: (fn, *args)}``, those named in ``remote``
-    on ``worker`` (None: all here) while this process runs the rest; a job that fails
-    there is run here."""
+def submit(jobs: dict, worker) -> dict:
+    """Send ``jobs`` (``{name: (fn, *args)}``) to ``worker``: ``{name: future}`` of those
+    it took (none without a worker, or from a broken pool); :func:`collect` gathers them."""
     there = {}
-    for n in remote if worker is not None else ():
+    for n, job in jobs.items() if worker is not None else ():
         try:
-            there[n] = worker.submit(*jobs[n])
+            there[n] = worker.submit(*job)
         except Exception:  # a broken pool: run here
             break
+    return there
+
+
+def collect(jobs: dict, there: dict) -> dict:
+    """``{name: fn(*args)}`` for ``jobs``: those not in ``there`` run here (first), the
+    others are the worker's results; a job that failed there is run here."""
     done = {name: job[0](*job[1:]) for name, job in jobs.items() if name not in there}
     for name, future in there.items():
         try:
@@ -456,35 +468,67 @@ def run_jobs(jobs: dict, worker, remote) -> dict:
     return {name: done[name] for name in jobs}
 
 
-def draw_all(runs, out: Path, worker=None) -> dict:
-    """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts).
+def run_jobs(jobs: dict, worker, remote) -> dict:
+    """``{name: fn(*args)}`` for ``jobs = {name: (fn, *args)}``, those named in ``remote``
+    on ``worker`` (None: all here) while this process runs the rest; a job that fails
+    there is run here."""
+    return collect(jobs, submit({n: jobs[n] for n in remote}, worker))
 
-    With ``worker`` (:func:`start_worker`) the two most costly figures are drawn there
-    while this process draws the rest (matplotlib is single-threaded: about 22 s of
-    drawing on a 2-core machine took about two thirds of the time). The PNGs are the same
-    either way;
-    a figure the worker cannot draw (a model registered in this process only) is
-    drawn here."""
-    jrc = runs.results["jrc"]
-    jobs = {  # the worker's first: the costliest two
+
+# the report's figures in its order: those drawn from the sweeps alone, then the traces'
+SWEEP_FIGURES = ("ttc_maps", "all_crashes", "crash_by_speed", "crash_severity", "dbn_vs_cc")
+TRACE_FIGURES = ("speed_profiles", "profiles", "p_le")
+ORDER = ("ttc_maps", "all_crashes", "speed_profiles", "profiles", "p_le", "crash_by_speed",
+         "crash_severity", "dbn_vs_cc")
+
+
+def sweep_jobs(results: dict, out: Path, worker=None) -> dict:
+    """The jobs of the figures that read the sweeps alone (``results``: protocol -> frame);
+    with a worker, each runs with this process's matplotlib settings."""
+    jrc = results["jrc"]
+    jobs = {
         "ttc_maps": (ttc_maps, jrc, out / "fig_ttc_maps_110_10.png", *paper.TTC_MAP_PAIR),
         "all_crashes": (crash_points, jrc, out / "fig_crashes_90_10.png",
                         *paper.ALL_CRASHES_PAIR),
+        "crash_by_speed": (crash_by_speed, results, out / "fig_crash_by_ego_speed.png"),
+        "crash_severity": (crash_severity, jrc, out / "fig_crash_severity.png"),
+        "dbn_vs_cc": (dbn_vs_cc, results, out / "fig_dbn_vs_cc_70_10.png",
+                      *paper.DBN_VS_CC_PAIR),
+    }
+    if worker is not None:  # the worker draws with this process's matplotlib settings
+        jobs = {n: (_with_rc, _rc(), *job) for n, job in jobs.items()}
+    return jobs
+
+
+def trace_jobs(runs, out: Path) -> dict:
+    """The jobs of the figures that read the traces."""
+    return {
         "speed_profiles": (speed_profiles, runs.speed_profiles, runs.speed_case,
                            out / "fig_speed_dbn_vs_cc_70_10.png"),
         "profiles": (profiles, runs.profiles, out / "fig_profiles_90_10.png",
                      paper.PROFILE_CASE),
         "p_le": (p_le, runs.profiles, out / "fig_p_le_90_10.png", paper.PROFILE_CASE),
-        "crash_by_speed": (crash_by_speed, runs.results, out / "fig_crash_by_ego_speed.png"),
-        "crash_severity": (crash_severity, jrc, out / "fig_crash_severity.png"),
-        "dbn_vs_cc": (dbn_vs_cc, runs.results, out / "fig_dbn_vs_cc_70_10.png",
-                      *paper.DBN_VS_CC_PAIR),
     }
-    remote = ("ttc_maps", "all_crashes")
-    if worker is not None:  # the worker draws with this process's matplotlib settings
-        rc = dict(_plt().rcParams)
-        jobs.update({n: (_with_rc, rc, *jobs[n]) for n in remote})
-    drawn = run_jobs(jobs, worker, remote)
-    figs = {name: drawn[name] for name in jobs}
+
+
+def start_sweep_figures(results: dict, out: Path, worker) -> dict:
+    """Send the sweeps' figures to ``worker`` as soon as the sweeps are done, so that it
+    draws them while this process runs the traces: :func:`draw_all`'s ``sent``."""
+    return submit(sweep_jobs(results, out, worker), worker)
+
+
+def draw_all(runs, out: Path, worker=None, sent: dict | None = None) -> dict:
+    """Every figure of the report; returns ``{name: path}`` (and the 70/10 counts).
+
+    With ``worker`` (:func:`start_worker`) the figures of the sweeps alone are drawn there
+    (``sent``: those :func:`start_sweep_figures` sent while the traces ran; else the two
+    most costly are sent now), while this process draws the rest (matplotlib is
+    single-threaded). The PNGs are the same either way; a figure the worker cannot draw
+    (a model registered in this process only) is drawn here."""
+    jobs = {**sweep_jobs(runs.results, out, worker), **trace_jobs(runs, out)}
+    if sent is None:
+        sent = submit({n: jobs[n] for n in ("ttc_maps", "all_crashes")}, worker)
+    drawn = collect({n: jobs[n] for n in ORDER}, sent)
+    figs = {name: drawn[name] for name in ORDER}
     figs["dbn_vs_cc"], figs["dbn_vs_cc_counts"] = drawn["dbn_vs_cc"]
     return figs

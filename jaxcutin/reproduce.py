@@ -36,14 +36,30 @@ class Runs(NamedTuple):
 
 def run_all(progress: Callable[[str], None] = lambda s: None) -> Runs:
     """Every sweep and trace the tables and figures need, each run once."""
-    results = {}
-    # the paper's five in its order, then any other cut-in model (installed plugins)
-    models = [*paper.MODELS, *(m for m in api.scenario_models("cut_in", None)
-                               if m not in paper.MODELS)]
-    for protocol in api.PROTOCOLS:
-        progress(f"sweep: both grids, {len(models)} models, protocol {protocol}")
-        results[protocol] = api.sweep(models=models, protocol=protocol, progress=progress)
+    results = sweep_all(progress)
+    return trace_all(results, progress)
+
+
+def report_models() -> list[str]:
+    """The paper's five in its order, then any other cut-in model (installed plugins)."""
+    return [*paper.MODELS, *(m for m in api.scenario_models("cut_in", None)
+                             if m not in paper.MODELS)]
+
+
+def sweep_all(progress: Callable[[str], None] = lambda s: None) -> dict:
+    """Both grids, every model, both protocols: ``{protocol: frame}``."""
+    models = report_models()
+    progress(f"sweep: both grids, {len(models)} models, protocols "
+             f"{' and '.join(api.PROTOCOLS)}")
+    # a model that never ends a case early runs once: its rows are the same under both
+    return api.sweeps(models=models, protocols=api.PROTOCOLS, progress=progress)
+
+
+def trace_all(results: dict, progress: Callable[[str], None] = lambda s: None) -> Runs:
+    """The traces the figures need, for the sweeps' ``results``: the :class:`Runs`."""
+    models = models_of(results["jrc"])
     case = pick_speed_case(results["jrc"])
+
     def text(c: dict) -> str:
         return (f"{c['ego_kmh']:g}/{c['cut_in_kmh']:g} km/h, {c['long_dist']:g} m, "
                 f"{c['lat_vel']:g} m/s")
@@ -344,7 +360,10 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
 def _reproduce(out: Path, t0: float, worker, progress) -> Path:
     from . import figures
 
-    runs = run_all(progress)
+    results = sweep_all(progress)
+    # the worker draws the sweeps' figures while this process runs the traces
+    sent = figures.start_sweep_figures(results, out, worker)
+    runs = trace_all(results, progress)
     progress(f"sweeps and traces done in {time.perf_counter() - t0:.1f} s; writing tables")
     tabs = tables(runs)
     for name, df in tabs.items():
@@ -355,7 +374,7 @@ def _reproduce(out: Path, t0: float, worker, progress) -> Path:
     for protocol, res in runs.results.items():
         io.write_csv_atomic(api.summary(res), out / f"summary_{protocol}.csv")
     progress("drawing figures")
-    figs = figures.draw_all(runs, out, worker)
+    figs = figures.draw_all(runs, out, worker, sent)
     path = write_report(out, runs, tabs, figs)
     progress(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
     return path

@@ -125,36 +125,40 @@ def robustness(kind: str, levels: Sequence[float], draws: int = 3, speed_range: 
             warnings.warn(note, stacklevel=2)
         say(note)
     tq = progress_bar(len(protocols) * len(levels), "level", f"robustness {kind}", bar)
-    curve, versus = [], []
     t0 = time.perf_counter()
     made = {m: engine.PROGRAMS[m] for m in names}
-    for proto in protocols:
-        # the exact run, with a perception run's columns (the DBN's restarts included)
-        # (the crash-only scenario throughout: the curves read no severity measure)
-        exact = api.sweep(models=names, speed_range=speed_range, params=all_params,
-                          protocol=proto, perception=Perception(), measures=False)
-        calm = exact.set_index(["model", *KEYS])["first_unsafe_s"].isna()
-        for level in levels:
-            p = perception_at(kind, level, latency_mode)
-            k = draws if p.random() else 1  # level 0, constant latency: no draw differs
-            res = exact if not p.active else api.sweep(
-                models=names, speed_range=speed_range, params=all_params, protocol=proto,
-                perception=p, draws=k, seed=seed, measures=False)
-            curve.append(_curve(res, calm, proto, kind, level, k).assign(
+    # the exact run, with a perception run's columns (the DBN's restarts included)
+    # (the crash-only scenario throughout: the curves read no severity measure); a model
+    # that never ends a case early runs once for both protocols (api.sweeps)
+    exact = api.sweeps(models=names, speed_range=speed_range, params=all_params,
+                       protocols=protocols, perception=Perception(), measures=False)
+    calm = {proto: exact[proto].set_index(["model", *KEYS])["first_unsafe_s"].isna()
+            for proto in protocols}
+    curve, versus = {proto: [] for proto in protocols}, {proto: [] for proto in protocols}
+    for level in levels:
+        p = perception_at(kind, level, latency_mode)
+        k = draws if p.random() else 1  # level 0, constant latency: no draw differs
+        runs = exact if not p.active else api.sweeps(
+            models=names, speed_range=speed_range, params=all_params, protocols=protocols,
+            perception=p, draws=k, seed=seed, measures=False)
+        for proto in protocols:
+            res = runs[proto]
+            curve[proto].append(_curve(res, calm[proto], proto, kind, level, k).assign(
                 speed_range=speed_range))
-            versus.append(_versus(res, proto, kind, level))
+            versus[proto].append(_versus(res, proto, kind, level))
             if tq is not None:
                 tq.update(1)
-            say(f"{proto} {kind} {level:g}: {k} draw(s) of {len(exact) // len(names):,} cases "
-                f"x {len(names)} models ({time.perf_counter() - t0:.0f} s so far)")
+            say(f"{proto} {kind} {level:g}: {k} draw(s) of {len(res) // len(names) // k:,} "
+                f"cases x {len(names)} models ({time.perf_counter() - t0:.0f} s so far)")
     if tq is not None:
         tq.close()
     # the exact run's program and the noisy draws' (the protocol is a per-case value, so
     # both share them; the levels of a kind share theirs)
     say("programs made (compiled, or read from the cache): " + ", ".join(
         f"{m} {engine.PROGRAMS[m] - k}" for m, k in made.items()))
-    return (pd.concat(curve, ignore_index=True)[COLUMNS],
-            pd.concat(versus, ignore_index=True))
+    return (pd.concat([c for proto in protocols for c in curve[proto]],
+                      ignore_index=True)[COLUMNS],
+            pd.concat([v for proto in protocols for v in versus[proto]], ignore_index=True))
 
 
 def _curve(res, calm, proto, kind, level, draws) -> pd.DataFrame:

@@ -85,3 +85,31 @@ def test_ended_early_only_where_a_model_ends_the_case(grid_results, dbn_grid):
     full = jaxcutin.sweep(models="all", cases=sample, protocol="full")
     assert not full["ended_early"].any()
     assert jaxcutin.sweep(models=["CC_human_driver"], cases=sample)["ended_early"].any()
+
+
+def test_sweeps_runs_a_model_that_never_ends_a_case_early_once():
+    """``sweeps``: each protocol's frame is what ``sweep(protocol=...)`` gives, row for
+    row and bit for bit; FSM, RSS and Reg157 run once (their rows relabelled, no time
+    spent), CC_human_driver and the DBN under each protocol (their rows differ)."""
+    columns = ["ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"]
+    sample = jaxcutin.api.case_frame("all").iloc[::97][columns]  # the cases of the test above
+    lines = []
+    got = jaxcutin.sweeps(models="all", cases=sample, protocols=("jrc", "full"),
+                          progress=lines.append)
+    assert list(got) == ["jrc", "full"]
+    for protocol, frame in got.items():
+        alone = jaxcutin.sweep(models="all", cases=sample, protocol=protocol)
+        pd.testing.assert_frame_equal(frame, alone, check_exact=True)
+    names = jaxcutin.api.scenario_models("cut_in", "all")
+    once = {n for n in names if not jaxcutin.api.reads_protocol(n)}
+    assert once == {"FSM", "RSS", "Reg157"}
+    for name in names:
+        assert (got["full"].attrs["timing"][name]["run_s"] > 0) == (name not in once), name
+        said = f"{name}: protocol full is protocol jrc's run ({name} never ends a case early)"
+        assert (said in lines) == (name in once), name
+    for name in ("CC_human_driver", "DBN"):  # they stop early: the protocols' rows differ
+        jrc, full = (got[p][got[p]["model"] == name].drop(columns="protocol")
+                     .reset_index(drop=True) for p in ("jrc", "full"))
+        assert not jrc.equals(full), name
+    assert list(jaxcutin.sweeps(models=["FSM"], cases=sample.iloc[:3], protocols="full")) \
+        == ["full"]
