@@ -155,9 +155,10 @@ def critical_scenarios(results: dict, printed: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for protocol, res in results.items():
         for rng, ego, cut in paper.CRITICAL:
-            dbn_ttc = _pair_stats(res, "DBN", ego, cut)[2]
+            both = pair(res, ego, cut)  # the pair's rows once, then each model's among them
+            dbn_ttc = _pair_stats(both, "DBN", ego, cut)[2]
             for model in models_of(next(iter(results.values()))):
-                n, pct, ttc = _pair_stats(res, model, ego, cut)
+                n, pct, ttc = _pair_stats(both, model, ego, cut)
                 # the paper's numbers are jrc numbers: only beside the jrc rows
                 known = (model, ego, cut) in ref.index and protocol == "jrc"
                 p = ref.loc[(model, ego, cut)] if known else missing
