@@ -51,6 +51,17 @@ def check_protocol(protocol: str, scenario="cut_in") -> str:
     return protocol
 
 
+def check_protocols(protocols, scenario="cut_in") -> list[str]:
+    """:func:`sweeps`' ``protocols`` checked: None gives every protocol of the scenario,
+    a string one protocol; each once, in the order given."""
+    scn = check_scenario(scenario)
+    protocols = (list(scn.protocols) if protocols is None
+                 else [protocols] if isinstance(protocols, str) else list(protocols))
+    if not protocols:
+        raise ValueError("protocols must name at least one protocol")
+    return list(dict.fromkeys(check_protocol(p, scn) for p in protocols))
+
+
 def scenario_models(scenario, models) -> list[str]:
     """Model names for a scenario (a name or the scenario itself); ``None`` or ``'all'``
     gives every model it supports."""
@@ -273,26 +284,23 @@ def sweeps(
     params: Mapping | None = None,
     dtype: str = "float64",
     progress: Callable[[str], None] | None = None,
-    protocols: Iterable[str] = PROTOCOLS,
+    protocols: Iterable[str] | str | None = None,
     perception: percep.Perception | Mapping | None = None,
     draws: int = 1,
     seed: int = 0,
     measures: bool = True,
 ) -> dict[str, pd.DataFrame]:
-    """:func:`sweep` under each of ``protocols``: ``{protocol: frame}``, each frame what
+    """:func:`sweep` under each of ``protocols`` (default: every protocol of the
+    scenario; cut-in: ``jrc`` and ``full``): ``{protocol: frame}``, each frame what
     ``sweep(protocol=...)`` gives, row for row and bit for bit. A model that never ends
     a case early (:func:`reads_protocol`) runs once, under the first protocol; its rows
-    under the others are those rows with their ``protocol`` relabelled, and its timing
-    there is zero."""
+    under the others are made from that run's outcomes (the scenario's ``result_frame``
+    under each protocol), and its timing there is zero."""
     scn = check_scenario(scenario)  # the scenario and the models, looked up once
     chosen = resolve_models(scn, models)
     names = list(chosen)
     check_dtype(dtype)
-    protocols = list(dict.fromkeys([protocols] if isinstance(protocols, str) else protocols))
-    if not protocols:
-        raise ValueError("protocols must name at least one protocol")
-    for protocol in protocols:
-        check_protocol(protocol, scn)
+    protocols = check_protocols(protocols, scn)
     all_params = check_params(chosen, params)
     perception, draws, seed = check_perception(perception, draws, seed)
     check_measures(scn, measures)
@@ -313,26 +321,23 @@ def sweeps(
         prepared = in_threads(one, names) if perception is None else map(one, names)
         for name, made in zip(names, prepared, strict=True):
             model = chosen[name]
-            res = None
+            at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
             for protocol in protocols:
-                if protocol != first and not reads_protocol(model):
-                    parts[protocol].append(res.assign(protocol=protocol))
+                if protocol == first or reads_protocol(model):
+                    (execute, extra), compile_s = made if protocol == first else one(
+                        name, protocol=protocol)
+                    t1 = time.perf_counter()
+                    out = execute()  # host arrays: the run has finished
+                    t2 = time.perf_counter()
+                    timing[protocol][name]["compile_s"] += compile_s
+                    timing[protocol][name]["run_s"] += t2 - t1
                     if progress:
-                        progress(f"{name}: protocol {protocol} is protocol {first}'s run "
-                                 f"({name} never ends a case early)")
-                    continue
-                (execute, extra), compile_s = made if protocol == first else one(
-                    name, protocol=protocol)
-                t1 = time.perf_counter()
-                out = execute()  # host arrays: the run has finished
-                t2 = time.perf_counter()
-                timing[protocol][name]["compile_s"] += compile_s
-                timing[protocol][name]["run_s"] += t2 - t1
-                if progress:
-                    at = f" (draw {draw + 1} of {draws})" if draws > 1 else ""
-                    under = f" (protocol {protocol})" if len(protocols) > 1 else ""
-                    progress(f"{name}{at}{under}: compiled in {compile_s:.2f} s, ran "
-                             f"{len(frame):,} cases in {t2 - t1:.2f} s")
+                        under = f" (protocol {protocol})" if len(protocols) > 1 else ""
+                        progress(f"{name}{at}{under}: compiled in {compile_s:.2f} s, ran "
+                                 f"{len(frame):,} cases in {t2 - t1:.2f} s")
+                elif progress:  # the first protocol's outcomes: the same under this one
+                    progress(f"{name}{at}: protocol {protocol} is protocol {first}'s run "
+                             f"({name} never ends a case early)")
                 res = scn.result_frame(model, frame, extra, out, protocol)
                 if not measures:  # never folded: left out, not NaN that reads as a result
                     res = res.drop(columns=list(scn.measure_columns), errors="ignore")

@@ -475,9 +475,7 @@ def run_jobs(jobs: dict, worker, remote) -> dict:
     return collect(jobs, submit({n: jobs[n] for n in remote}, worker))
 
 
-# the report's figures in its order: those drawn from the sweeps alone, then the traces'
-SWEEP_FIGURES = ("ttc_maps", "all_crashes", "crash_by_speed", "crash_severity", "dbn_vs_cc")
-TRACE_FIGURES = ("speed_profiles", "profiles", "p_le")
+# the report's figures in its order (sweep_jobs' and trace_jobs' names)
 ORDER = ("ttc_maps", "all_crashes", "speed_profiles", "profiles", "p_le", "crash_by_speed",
          "crash_severity", "dbn_vs_cc")
 

@@ -343,9 +343,11 @@ def reproduce(out, force: bool = False, progress: Callable[[str], None] = lambda
               figure_worker: bool = False):
     """Run every sweep once and write the tables (CSV and Markdown), the figures (PNG)
     and ``report.md`` under ``out``. Returns the report's path. ``figure_worker``: draw
-    two figures in a second, spawned process (the command line does; from a script, that
-    process imports the script's ``__main__`` again, so its top level must be guarded by
-    ``if __name__ == "__main__":``)."""
+    the five figures that read the sweeps alone in a second, spawned process while the
+    traces run (the command line does; from a script, that process imports the script's
+    ``__main__`` again, so its top level must be guarded by ``if __name__ ==
+    "__main__":``). Should the traces or the tables fail, the figures already sent may
+    still be written (each whole) beside what the folder held."""
     from . import figures
 
     out = check_out(out, force)

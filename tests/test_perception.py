@@ -340,6 +340,21 @@ def test_a_sweep_without_the_measures_drops_their_columns_and_keeps_every_other_
     assert (full["model"] == lean["model"]).all()
 
 
+@pytest.mark.slow
+def test_sweeps_with_noise_and_draws_are_each_protocols_sweep():
+    """``sweeps`` under perception, two draws, the protocols in the other order: FSM runs
+    once, CC_human_driver and the DBN under each; every frame is that protocol's sweep."""
+    kw = dict(models="FSM,CC_human_driver,DBN", cases=CASES, perception=NOISY, draws=2, seed=4)
+    lines = []
+    got = jaxcutin.sweeps(**kw, protocols=("full", "jrc"), progress=lines.append)
+    assert list(got) == ["full", "jrc"]
+    for protocol, frame in got.items():
+        pd.testing.assert_frame_equal(frame, jaxcutin.sweep(**kw, protocol=protocol),
+                                      check_exact=True)
+    assert sum("FSM (draw" in x and "is protocol full's run" in x for x in lines) == 2
+    assert got["jrc"]["ended_early"].any()  # CC_human_driver ended cases: jrc differs
+
+
 @pytest.mark.parametrize("kw, msg", [
     (dict(measures="no"), "measures must be True or False"),
     (dict(scenario="cut_out", models="FSM", measures=False), "folds no crash severity"),

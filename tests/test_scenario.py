@@ -113,3 +113,15 @@ def test_sweeps_runs_a_model_that_never_ends_a_case_early_once():
         assert not jrc.equals(full), name
     assert list(jaxcutin.sweeps(models=["FSM"], cases=sample.iloc[:3], protocols="full")) \
         == ["full"]
+
+
+def test_sweeps_protocols_are_checked():
+    check = jaxcutin.api.check_protocols
+    assert check(None) == ["jrc", "full"] and check(None, "cut_out") == ["jrc"]
+    assert check("full") == ["full"] and check(["full", "jrc", "full"]) == ["full", "jrc"]
+    with pytest.raises(ValueError, match="at least one"):
+        check([])
+    with pytest.raises(ValueError, match="protocol 'full' is not for cut_out"):
+        check(["jrc", "full"], "cut_out")
+    with pytest.raises(ValueError, match=r"protocol must be one of jrc, full; got \['jrc'\]"):
+        jaxcutin.sweep(protocol=["jrc"])

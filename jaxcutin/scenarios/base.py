@@ -4,7 +4,9 @@ Every scenario's per-case leaves (a pytree dataclass of ``(n,)`` arrays) hold at
 least ``ego_v_mps`` (the ego's plan), ``freq_hz``, ``follow_accel_mps2``, ``one``
 (ones: see ``engine.compute_once``) and ``stop_ok`` (the protocol: a model may end
 the case early; replaced per sweep with ``dataclasses.replace``); the rest is the
-scenario's own.
+scenario's own. Only the engine reads ``stop_ok``, and only for a model that
+``stops_early``: a scenario's kernel must not, so that a model that never ends a case
+early gives the same outcomes under every protocol (``api.sweeps`` runs it once).
 
 A scenario owns its cases (columns, ranges, grids, the per-case leaves), the other
 vehicles' motion, what the ego observes, when its loop ends, and its outputs (result
