@@ -17,6 +17,20 @@ def _sweep_at(line, gaps, model, protocol="jrc"):
     return jaxcutin.sweep(models=[model], cases=cases, protocol=protocol)
 
 
+def _sweep_in_grid_batches(model, cases):
+    """``sweep(cases=...)`` in batches of the two grids' size, the last one filled up
+    with copies of its first case (dropped after): the grids' compiled programs, which
+    the suite has made (a 129,010-case batch would compile programs of its own)."""
+    n = len(jaxcutin.scenarios.get("cut_in").case_frame("all"))
+    parts = []
+    for start in range(0, len(cases), n):
+        part = cases.iloc[start:start + n]
+        fill = part.iloc[[0] * (n - len(part))]
+        parts.append(jaxcutin.sweep(models=[model], cases=pd.concat([part, fill]))
+                     .iloc[:len(part)])
+    return pd.concat(parts, ignore_index=True)
+
+
 def test_ends_are_crashes_within_tol_of_no_crash():
     """Each reported end is a crash case, and tol beyond it (inside the range) is not."""
     df = jaxcutin.boundary([(60, 10)], [0.6, 1.5], gap=(1, 60), tol=0.01,
@@ -101,7 +115,7 @@ def test_intervals_agree_with_a_sweep_every_centimetre():
         cases = pd.DataFrame([(e, c, g, v) for e, c in ((60, 10), (110, 10)) for v in lats
                               for g in gaps],
                              columns=["ego_kmh", "cut_in_kmh", "long_dist", "lat_vel"])
-        dense = jaxcutin.sweep(models=[model], cases=cases)
+        dense = _sweep_in_grid_batches(model, cases)
         missed = []
         for (ego, cut, v), g in dense.groupby(["ego_kmh", "cut_in_kmh", "lat_vel"]):
             hit = bd.inside(df, model, "jrc", ego, cut, v, g["long_dist"])

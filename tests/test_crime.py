@@ -14,7 +14,11 @@ What the comparison changes in CriMe, and why (each a stated difference, not a t
   so on a lane along x (orientation exactly 0.0) ALongReq is always 0; the test returns
   that orientation as 1e-300 (its cosine is exactly 1).
 * ``compute_lanelet_width_orientation`` smooths the lane's vertices on every call; the
-  test caches that pure function's result (speed only: the values are the same).
+  test caches that pure function's result (speed only: the values are the same). So it
+  does with commonroad-io's occupancy lookup (a scan of the prediction's list per sample)
+  and the vehicle parameters CriMe reads from YAML per configuration: 27 to 36 % of the
+  oracle's time a trace, every value bit for bit the same; the module's fixture 134 s
+  before, 109 s after, traces compiled, nothing beside it (2026-12-25).
 * CriMe projects a car's speed magnitude onto the lane; both cars keep heading 0 here,
   so the test hands CriMe the longitudinal speed (``velocity_y = 0``; the positions hold
   the lateral motion).
@@ -75,6 +79,50 @@ def _memo(module, name: str) -> None:
     setattr(module, name, cached)
 
 
+def _index_occupancies() -> None:
+    """commonroad-io finds a prediction's occupancy at a time step by scanning its list
+    (``Prediction.occupancy_at_time_step``), and CriMe asks for it at every sample of every
+    measure: a third of the oracle's time. The same first match, from a dict built once
+    per list (speed only: the occupancy returned is the one the scan returns)."""
+    from commonroad.prediction.prediction import Prediction
+
+    scan = Prediction.occupancy_at_time_step
+
+    def occupancy_at_time_step(self, time_step):
+        occupancies = self.occupancy_set
+        index = self.__dict__.get("_jaxcutin_occupancies")
+        if index is None or index[0] is not occupancies:
+            first = None
+            if all(type(o.time_step) is int for o in occupancies):
+                first = {}
+                for o in occupancies:
+                    first.setdefault(o.time_step, o)
+            index = self.__dict__["_jaxcutin_occupancies"] = (occupancies, first)
+        if index[1] is None or type(time_step) is not int:  # intervals: the scan itself
+            return scan(self, time_step)
+        return index[1].get(time_step)
+
+    Prediction.occupancy_at_time_step = occupancy_at_time_step
+
+
+def _keep_vehicle_parameters() -> None:
+    """CriMe's configuration reads the BMW 320i's parameters from their YAML file each
+    time one is made (one per trace: 5 % of the oracle's time). Read once; each
+    configuration gets a copy of its own (speed only: the same values)."""
+    import copy
+
+    import commonroad_crime.data_structure.configuration as conf
+
+    read, kept = conf.parameters_vehicle2, []
+
+    def parameters_vehicle2():
+        if not kept:
+            kept.append(read())
+        return copy.deepcopy(kept[0])
+
+    conf.parameters_vehicle2 = parameters_vehicle2
+
+
 def _patch_crime():
     """The changes the module's docstring states (rounding, orientation, caches)."""
     import commonroad_crime.utility.general as ug
@@ -92,6 +140,8 @@ def _patch_crime():
 
     width_orientation._jaxcutin = True
     us.compute_lanelet_width_orientation = width_orientation
+    _index_occupancies()
+    _keep_vehicle_parameters()
     for name in ("smoothing_reference_path", "_compute_width_from_lanalet_boundary",
                  "compute_orientation_from_polyline", "compute_pathlength_from_polyline"):
         _memo(us, name)

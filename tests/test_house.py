@@ -166,7 +166,8 @@ def test_two_devices_equal_one_bit_for_bit(tmp_path):
     """The case axis sharded over 2 host devices (XLA's forced device count, the user's
     XLA_FLAGS kept): both grids, all five models, both protocols, off-grid cases and a
     trace, with and without perception noise and latency, bit for bit what one device
-    gives."""
+    gives. The one-device run keeps this process's XLA_FLAGS, so its programs are the
+    suite's own (read from the compilation cache where another test made them first)."""
     import pickle
     import subprocess
     import sys
@@ -174,8 +175,10 @@ def test_two_devices_equal_one_bit_for_bit(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(SHARD_SCRIPT)
     out = {}
+    flags = os.environ.get("XLA_FLAGS", "")
     for n in (1, 2):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"}
+        forced = f" --xla_force_host_platform_device_count={n}" if n > 1 else ""
+        env = {**os.environ, "XLA_FLAGS": (flags + forced).strip()}
         r = subprocess.run([sys.executable, str(script), str(tmp_path / f"{n}.pkl")],
                            env=env, capture_output=True, text=True, check=True)
         assert r.stderr.strip().splitlines()[-1] == f"devices {n}", r.stderr

@@ -123,12 +123,30 @@ CASES = pd.DataFrame({
 })
 
 
+class _FirstSeconds(scenarios.cut_in.CutIn):
+    """The cut-in scenario on the first ``EAGER_MAIN_STEPS`` samples of its horizon: where
+    :data:`CASES`' first two cut-ins, the models' braking and the crash all happen."""
+
+    def n_steps(self, static: int) -> int:
+        return static + 1 + EAGER_MAIN_STEPS
+
+
+EAGER_MAIN_STEPS = 60  # of the 350-sample horizon: every output but ``steps`` is set by 30
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("model", BASELINES)
 def test_jit_equals_no_jit(model):
+    """The compiled scan against JAX's eager execution, one operation at a time (no XLA
+    rewrite across operations). Eager costs about 0.3 s a step, so both run the horizon's
+    first 60 samples (76 steps, not 366): the short run gives the whole horizon's outputs,
+    ``steps`` aside, bit for bit (asserted first), so the comparison covers every event."""
     cases = scenario.make_cases(CASES.iloc[:2])
-    m, scn = models.get(model), scenarios.get("cut_in")
+    m, scn = models.get(model), _FirstSeconds()
     jitted = engine.run(scn, m, cases)
+    whole = engine.run(scenarios.get("cut_in"), m, cases)
+    for k in whole.keys() - {"steps"}:
+        np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(whole[k]), err_msg=k)
     params = engine.broadcast_params(m.params_cls(), cases.n)
     with jax.disable_jit():
         plain = engine._run(scn, m, scn.static(cases), False, params, cases)

@@ -337,8 +337,11 @@ def test_bad_input_names_the_flag_before_compiling(argv, message, tmp_path, caps
 @pytest.mark.slow
 def test_killed_run_resumes_to_the_clean_runs_files(tmp_path):
     """SIGKILL after some chunks, rerun: it completes, says what it skipped, and its files
-    equal a clean run's bit for bit."""
-    env = {**os.environ, "JAXCUTIN_NO_CACHE": "1"}
+    equal a clean run's bit for bit. The three processes share a compilation cache of
+    their own (the kill comes after every compile: the programs are made in chunk 0),
+    so only the first compiles."""
+    env = {**os.environ, "JAXCUTIN_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("JAXCUTIN_NO_CACHE", None)
     args = [sys.executable, "-m", "jaxcutin", "montecarlo", "--cases", "12000", "--chunk",
             "2000", "--models", "RSS,Reg157", "--seed", "5"]
     clean, killed = tmp_path / "clean", tmp_path / "killed"
