@@ -35,8 +35,8 @@ What the comparison changes in CriMe, and why (each a stated difference, not a t
   its speed until then; where CriMe's is inf the ego never gets there within the trace.
 
 THW and ALongReq are compared at up to 40 samples of each trace (CriMe takes ~10 ms a
-sample); HW, TTC, TET and TIT at every driven sample. Slow tier: about 8 minutes for
-the 250 traces on 2 cores.
+sample); HW, TTC, TET and TIT at every driven sample. The fixture, 250 traces: 109 s
+alone on 2 cores (traces compiled), 255 s inside a whole-suite run (2026-12-25).
 """
 
 from __future__ import annotations

@@ -175,7 +175,8 @@ def test_two_devices_equal_one_bit_for_bit(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(SHARD_SCRIPT)
     out = {}
-    flags = os.environ.get("XLA_FLAGS", "")
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if not f.startswith("--xla_force_host_platform_device_count="))
     for n in (1, 2):
         forced = f" --xla_force_host_platform_device_count={n}" if n > 1 else ""
         env = {**os.environ, "XLA_FLAGS": (flags + forced).strip()}

@@ -124,29 +124,27 @@ CASES = pd.DataFrame({
 
 
 class _FirstSeconds(scenarios.cut_in.CutIn):
-    """The cut-in scenario on the first ``EAGER_MAIN_STEPS`` samples of its horizon: where
-    :data:`CASES`' first two cut-ins, the models' braking and the crash all happen."""
+    """The cut-in scenario with a horizon of 60 samples instead of 350: each case ends at
+    its own step (lead-in plus horizon), as on the whole horizon."""
 
-    def n_steps(self, static: int) -> int:
-        return static + 1 + EAGER_MAIN_STEPS
-
-
-EAGER_MAIN_STEPS = 60  # of the 350-sample horizon: every output but ``steps`` is set by 30
+    horizon_steps = 60
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("model", BASELINES)
 def test_jit_equals_no_jit(model):
     """The compiled scan against JAX's eager execution, one operation at a time (no XLA
-    rewrite across operations). Eager costs about 0.3 s a step, so both run the horizon's
-    first 60 samples (76 steps, not 366): the short run gives the whole horizon's outputs,
-    ``steps`` aside, bit for bit (asserted first), so the comparison covers every event."""
+    rewrite across operations). Eager costs about 0.3 s a step, so both run a 60-sample
+    horizon (76 steps, not 366). On it :data:`CASES`' first two cases give the whole
+    horizon's outputs bit for bit, ``steps`` aside (asserted first: every output is set
+    by sample 30), and still end at steps of their own."""
     cases = scenario.make_cases(CASES.iloc[:2])
     m, scn = models.get(model), _FirstSeconds()
     jitted = engine.run(scn, m, cases)
     whole = engine.run(scenarios.get("cut_in"), m, cases)
     for k in whole.keys() - {"steps"}:
         np.testing.assert_array_equal(np.asarray(jitted[k]), np.asarray(whole[k]), err_msg=k)
+    assert len(set(np.asarray(jitted["steps"]).tolist())) == 2  # two ends of their own
     params = engine.broadcast_params(m.params_cls(), cases.n)
     with jax.disable_jit():
         plain = engine._run(scn, m, scn.static(cases), False, params, cases)

@@ -454,7 +454,7 @@ class CutIn(Scenario):
     protocols = ("jrc", "full")
     measures_ttc = True
     measures = True  # fold the crash severity and criticality measures (crash_only: off)
-    horizon_steps = HORIZON_SAMPLES
+    horizon_steps = HORIZON_SAMPLES  # the planned horizon's samples (observe, n_steps)
     one_loop_safe = True  # cut_in_state and advance select the lead-in's values by k
     result_columns = (
         "model", "protocol", "speed_range", "ego_kmh", "cut_in_kmh", "long_dist", "lat_vel",
@@ -498,7 +498,7 @@ class CutIn(Scenario):
 
     # ---- kernel -----------------------------------------------------------------------
     def n_steps(self, static: int) -> int:
-        return static + 1 + HORIZON_SAMPLES
+        return static + 1 + self.horizon_steps
 
     def start(self, c: CutInCases, static: int):
         # Phase 1 covers every lead-in (indices 0..max_lead), phase 2 the rest, where
@@ -515,7 +515,7 @@ class CutIn(Scenario):
         return ego_x0, world, n_lead, LeadSample(lead.cut_x_m, lead.cut_y_m, ego_next)
 
     def observe(self, c: CutInCases, carry, k, lead):
-        n_samples = HORIZON_SAMPLES + c.lead_len + 1
+        n_samples = self.horizon_steps + c.lead_len + 1
         valid = k < n_samples
         op = ops.current()
         active = op.and_(k < n_samples - 1, op.not_(carry.done))
@@ -648,7 +648,7 @@ class CutIn(Scenario):
         res["min_ttc"] = np.asarray(out["min_ttc_s"], dtype=np.float64)
         # the model's early stop ended the loop before its last step (protocol jrc); the
         # later samples are the ego's never-driven plan, which the minTTC reads
-        horizon = HORIZON_SAMPLES + lead_in_length(frame["lat_vel"].to_numpy())
+        horizon = self.horizon_steps + lead_in_length(frame["lat_vel"].to_numpy())
         res["ended_early"] = np.asarray(out["steps"]) < horizon
         nan = np.full(len(frame), np.nan)
         for k in ("pfs", "cfs"):
