@@ -1,0 +1,151 @@
+"""What a test run spends compiling: a pytest plugin, and its report.
+
+    JAXCUTIN_CACHE_DIR=$(mktemp -d) COMPILE_REPORT_DIR=/tmp/cr PYTHONPATH=sweeps \\
+        python -m pytest -m "not slow" -n 2 -p compile_report      # an empty cache: cold
+    python sweeps/compile_report.py /tmp/cr                       # the report
+
+Each pytest process (each xdist worker) writes ``COMPILE_REPORT_DIR/<worker>.json``:
+
+* per test, its wall time and JAX's own compile events (``jax.monitoring``: tracing,
+  lowering, XLA's backend compile, what the persistent cache saved);
+* every engine program a test made (``engine._compile``: a program not yet in this
+  process's memory), with what fixes it (scenario, model, the scenario's static
+  configuration, trace, shared pre-pass, perception, dtype, parameters) and its batch,
+  and the seconds it took (tracing or reading the export, compiling or reading the
+  executable).
+
+The report says how many distinct programs the run made, what they cost, and how much
+would go if programs that differ only in their batch, or only in their lead-in bucket,
+were one: the figures of docs/performance.md's "What stands between the targets and this
+machine" (2026-12-25). A measuring tool, not a test; a plugin, so nothing in the package
+changes.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+_TEST = ["<collection>"]
+_EVENTS: dict = collections.defaultdict(lambda: collections.defaultdict(float))
+_PROGRAMS: list = []
+
+
+def _describe(static, args) -> tuple[dict, int]:
+    import jax
+    import numpy as np
+
+    scn, model, scn_static, trace = static
+    params, cases, shared, q = args
+    leaves = jax.tree.leaves(cases)
+    n = int(np.shape(leaves[0])[0]) if leaves else 0
+    what = {
+        "scenario": type(scn).__name__, "model": model.name, "static": repr(scn_static),
+        "trace": bool(trace),
+        "shared": None if shared is None else int(np.shape(jax.tree.leaves(shared[0])[0])[0]),
+        "perception": q is not None, "dtype": str(np.asarray(cases.freq_hz).dtype),
+        "params": str(jax.tree.structure(params)),
+    }
+    return what, n
+
+
+def pytest_configure(config):
+    import jax
+
+    from jaxcutin import engine
+
+    def on_event(event, duration, **_):
+        _EVENTS[_TEST[0]][event] += duration
+        _EVENTS[_TEST[0]][event + " (count)"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    compile_ = engine._compile
+
+    def timed(static, args):
+        t = time.perf_counter()
+        out = compile_(static, args)
+        what, n = _describe(static, args)
+        _PROGRAMS.append({"test": _TEST[0], "what": what, "cases": n,
+                          "seconds": time.perf_counter() - t})
+        return out
+
+    engine._compile = timed
+
+
+_STARTED: dict = {}
+
+
+def pytest_runtest_setup(item):  # not called where a skip mark stops the setup first
+    _TEST[0] = item.nodeid
+    _STARTED[item.nodeid] = time.perf_counter()
+
+
+def pytest_runtest_teardown(item):
+    if item.nodeid in _STARTED:
+        _EVENTS[item.nodeid]["wall"] += time.perf_counter() - _STARTED.pop(item.nodeid)
+
+
+def pytest_sessionfinish(session):
+    folder = os.environ.get("COMPILE_REPORT_DIR")
+    if not folder:
+        return
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    (Path(folder) / f"{worker}.json").write_text(
+        json.dumps({"events": _EVENTS, "programs": _PROGRAMS}))
+
+
+def report(folder: Path) -> str:
+    events, programs = collections.Counter(), []
+    for path in sorted(folder.glob("*.json")):
+        data = json.loads(path.read_text())
+        for per_test in data["events"].values():
+            events.update(per_test)
+        programs += data["programs"]
+    first: dict = {}  # a program's first making (later ones: read back after a module ended)
+    for p in programs:
+        key = (json.dumps(p["what"], sort_keys=True), p["cases"])
+        first.setdefault(key, p)
+
+    def merged(drop_cases: bool, drop_lead: bool) -> float:
+        """Seconds saved if programs equal but for their batch / lead-in were one."""
+        groups = collections.defaultdict(list)
+        for (what, n), p in first.items():
+            w = json.loads(what)
+            if drop_lead and w["scenario"].startswith("CutIn"):
+                w["static"] = "lead"
+            groups[(json.dumps(w, sort_keys=True), None if drop_cases and n <= 1024 else n)
+                   ].append(p["seconds"])
+        return sum(sum(s) - max(s) for s in groups.values())
+
+    made = sum(p["seconds"] for p in first.values())
+    again = sum(p["seconds"] for p in programs) - made
+    by_cases = collections.Counter(n for _, n in first)
+    lines = [
+        f"tests: {events['wall']:.0f} s of the workers' time",
+        f"JAX: tracing {events['/jax/core/compile/jaxpr_trace_duration']:.0f} s, lowering "
+        f"{events['/jax/core/compile/jaxpr_to_mlir_module_duration']:.0f} s, XLA compiles "
+        f"{events['/jax/core/compile/backend_compile_duration']:.0f} s "
+        f"({events['/jax/core/compile/backend_compile_duration (count)']:.0f} programs, most "
+        f"of them small), the persistent cache saved "
+        f"{events['/jax/compilation_cache/compile_time_saved_sec']:.0f} s",
+        f"engine programs: {len(first)} distinct, {made:.0f} s to make them; "
+        f"{len(programs) - len(first)} made again (after a module's programs were "
+        f"released), {again:.0f} s",
+        "distinct programs by batch: " + ", ".join(f"{n}: {c}" for n, c in sorted(
+            by_cases.items())),
+        f"saved if programs differing only in a batch of <= 1,024 cases were one: "
+        f"{merged(True, False):.0f} s; only in the lead-in bucket: {merged(False, True):.0f} s;"
+        f" either: {merged(True, True):.0f} s",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
+        sys.exit("usage: python sweeps/compile_report.py COMPILE_REPORT_DIR")
+    print(report(Path(sys.argv[1])))
