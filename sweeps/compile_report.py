@@ -1,24 +1,33 @@
 """What a test run spends compiling: a pytest plugin, and its report.
 
-    JAXCUTIN_CACHE_DIR=$(mktemp -d) COMPILE_REPORT_DIR=/tmp/cr PYTHONPATH=sweeps \\
+    out=$(mktemp -d)
+    JAXCUTIN_CACHE_DIR=$(mktemp -d) COMPILE_REPORT_DIR=$out PYTHONPATH=sweeps \\
         python -m pytest -m "not slow" -n 2 -p compile_report      # an empty cache: cold
-    python sweeps/compile_report.py /tmp/cr                       # the report
+    python sweeps/compile_report.py $out                          # the report
 
 Each pytest process (each xdist worker) writes ``COMPILE_REPORT_DIR/<worker>.json``:
 
-* per test, its wall time and JAX's own compile events (``jax.monitoring``: tracing,
-  lowering, XLA's backend compile, what the persistent cache saved);
-* every engine program a test made (``engine._compile``: a program not yet in this
-  process's memory), with what fixes it (scenario, model, the scenario's static
-  configuration, trace, shared pre-pass, perception, dtype, parameters) and its batch,
-  and the seconds it took (tracing or reading the export, compiling or reading the
-  executable).
+* per test, its wall time (setup, call and teardown) and JAX's own compile events
+  (``jax.monitoring``: tracing, lowering, XLA's backend compile, what the persistent cache
+  saved);
+* every scan program that ``engine.prepare`` makes (``engine._compile``: a program not in
+  this process's memory), with what fixes it (the scenario, every field of the model as
+  the engine's export key names it, the scenario's static configuration, trace, the shared
+  pre-pass's batch, the perception sample's shapes, dtype, parameters), its batch, when it
+  started and the seconds it took (tracing or reading the export, then compiling or reading
+  the executable).
 
-The report says how many distinct programs the run made, what they cost, and how much
-would go if programs that differ only in their batch, or only in their lead-in bucket,
-were one: the figures of docs/performance.md's "What stands between the targets and this
-machine" (2026-12-25). A measuring tool, not a test; a plugin, so nothing in the package
-changes.
+Not counted as programs: ``engine.run_program``'s (the falsifier's gradient), the engine's
+small jitted helpers, eager operations and subprocesses; JAX's events include them.
+Programs prepared in threads side by side (a sweep's models) overlap in time, so their
+seconds add up to more than the wall time they took.
+
+The report says how many distinct programs the run made, what their first making cost
+(the earliest, over every worker), how often one was made again (by the other worker, or
+read back after a module released its programs), and how much would go if programs that
+differ only in their batch, or only in the cut-in's lead-in bucket, were one: the figures
+of docs/performance.md's "Issue 21's targets on this machine (2026-12-25)". A measuring
+tool, not a test: nothing in the package changes.
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 _TEST = ["<collection>"]
 _EVENTS: dict = collections.defaultdict(lambda: collections.defaultdict(float))
 _PROGRAMS: list = []
@@ -39,16 +50,20 @@ def _describe(static, args) -> tuple[dict, int]:
     import jax
     import numpy as np
 
+    from jaxcutin import engine
+
     scn, model, scn_static, trace = static
     params, cases, shared, q = args
     leaves = jax.tree.leaves(cases)
     n = int(np.shape(leaves[0])[0]) if leaves else 0
     what = {
-        "scenario": type(scn).__name__, "model": model.name, "static": repr(scn_static),
+        "scenario": f"{scn.name} ({type(scn).__qualname__})", "model": model.name,
+        "fields": repr(engine._describe_model(model)), "static": repr(scn_static),
         "trace": bool(trace),
-        "shared": None if shared is None else int(np.shape(jax.tree.leaves(shared[0])[0])[0]),
-        "perception": q is not None, "dtype": str(np.asarray(cases.freq_hz).dtype),
-        "params": str(jax.tree.structure(params)),
+        "shared": None if shared is None else int(np.shape(jax.tree.leaves(shared[1])[0])[0]),
+        "perception": None if q is None else repr(
+            jax.tree.map(lambda x: (np.shape(x), np.dtype(x.dtype).name), q)),
+        "dtype": str(np.asarray(cases.freq_hz).dtype), "params": str(jax.tree.structure(params)),
     }
     return what, n
 
@@ -66,27 +81,23 @@ def pytest_configure(config):
     compile_ = engine._compile
 
     def timed(static, args):
+        what, n = _describe(static, args)
+        start = time.time()
         t = time.perf_counter()
         out = compile_(static, args)
-        what, n = _describe(static, args)
-        _PROGRAMS.append({"test": _TEST[0], "what": what, "cases": n,
+        _PROGRAMS.append({"test": _TEST[0], "what": what, "cases": n, "start": start,
                           "seconds": time.perf_counter() - t})
         return out
 
     engine._compile = timed
 
 
-_STARTED: dict = {}
-
-
-def pytest_runtest_setup(item):  # not called where a skip mark stops the setup first
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
     _TEST[0] = item.nodeid
-    _STARTED[item.nodeid] = time.perf_counter()
-
-
-def pytest_runtest_teardown(item):
-    if item.nodeid in _STARTED:
-        _EVENTS[item.nodeid]["wall"] += time.perf_counter() - _STARTED.pop(item.nodeid)
+    t = time.perf_counter()
+    yield
+    _EVENTS[item.nodeid]["wall"] += time.perf_counter() - t
 
 
 def pytest_sessionfinish(session):
@@ -106,8 +117,8 @@ def report(folder: Path) -> str:
         for per_test in data["events"].values():
             events.update(per_test)
         programs += data["programs"]
-    first: dict = {}  # a program's first making (later ones: read back after a module ended)
-    for p in programs:
+    first: dict = {}  # a program's first making, over every worker (later ones: made again)
+    for p in sorted(programs, key=lambda p: p["start"]):
         key = (json.dumps(p["what"], sort_keys=True), p["cases"])
         first.setdefault(key, p)
 
@@ -116,7 +127,7 @@ def report(folder: Path) -> str:
         groups = collections.defaultdict(list)
         for (what, n), p in first.items():
             w = json.loads(what)
-            if drop_lead and w["scenario"].startswith("CutIn"):
+            if drop_lead and w["scenario"].startswith("cut_in "):
                 w["static"] = "lead"
             groups[(json.dumps(w, sort_keys=True), None if drop_cases and n <= 1024 else n)
                    ].append(p["seconds"])
@@ -130,17 +141,17 @@ def report(folder: Path) -> str:
         f"JAX: tracing {events['/jax/core/compile/jaxpr_trace_duration']:.0f} s, lowering "
         f"{events['/jax/core/compile/jaxpr_to_mlir_module_duration']:.0f} s, XLA compiles "
         f"{events['/jax/core/compile/backend_compile_duration']:.0f} s "
-        f"({events['/jax/core/compile/backend_compile_duration (count)']:.0f} programs, most "
-        f"of them small), the persistent cache saved "
-        f"{events['/jax/compilation_cache/compile_time_saved_sec']:.0f} s",
+        f"({events['/jax/core/compile/backend_compile_duration (count)']:.0f} programs, "
+        f"small ones among them), the persistent cache saved "
+        f"{max(0.0, events['/jax/compilation_cache/compile_time_saved_sec']):.0f} s",
         f"engine programs: {len(first)} distinct, {made:.0f} s to make them; "
-        f"{len(programs) - len(first)} made again (after a module's programs were "
-        f"released), {again:.0f} s",
+        f"{len(programs) - len(first)} made again (by the other worker, or read back after a "
+        f"module released its programs), {again:.0f} s",
         "distinct programs by batch: " + ", ".join(f"{n}: {c}" for n, c in sorted(
             by_cases.items())),
         f"saved if programs differing only in a batch of <= 1,024 cases were one: "
         f"{merged(True, False):.0f} s; only in the lead-in bucket: {merged(False, True):.0f} s;"
-        f" either: {merged(True, True):.0f} s",
+        f" both merges together: {merged(True, True):.0f} s (of the programs' seconds)",
     ]
     return "\n".join(lines)
 
