@@ -122,15 +122,17 @@ def report(folder: Path) -> str:
         key = (json.dumps(p["what"], sort_keys=True), p["cases"])
         first.setdefault(key, p)
 
+    from jaxcutin.engine import SMALL_BATCH  # the batches that run as one loop
+
     def merged(drop_cases: bool, drop_lead: bool) -> float:
         """Seconds saved if programs equal but for their batch / lead-in were one."""
         groups = collections.defaultdict(list)
-        for (what, n), p in first.items():
-            w = json.loads(what)
+        for p in first.values():
+            w, n = dict(p["what"]), p["cases"]
             if drop_lead and w["scenario"].startswith("cut_in "):
                 w["static"] = "lead"
-            groups[(json.dumps(w, sort_keys=True), None if drop_cases and n <= 1024 else n)
-                   ].append(p["seconds"])
+            groups[(json.dumps(w, sort_keys=True), None if drop_cases and n <= SMALL_BATCH
+                    else n)].append(p["seconds"])
         return sum(sum(s) - max(s) for s in groups.values())
 
     made = sum(p["seconds"] for p in first.values())
@@ -149,7 +151,7 @@ def report(folder: Path) -> str:
         f"module released its programs), {again:.0f} s",
         "distinct programs by batch: " + ", ".join(f"{n}: {c}" for n, c in sorted(
             by_cases.items())),
-        f"saved if programs differing only in a batch of <= 1,024 cases were one: "
+        f"saved if programs differing only in a batch of <= {SMALL_BATCH:,} cases were one: "
         f"{merged(True, False):.0f} s; only in the lead-in bucket: {merged(False, True):.0f} s;"
         f" both merges together: {merged(True, True):.0f} s (of the programs' seconds)",
     ]
